@@ -1,0 +1,28 @@
+//! Activations by name, as configs spell them.
+
+use candle_core::{Result, Tensor};
+use serde::{Deserialize, Serialize};
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "snake_case")]
+pub enum Activation {
+    /// Exact (erf) GELU: DINOv2, UWM, PyTorch `nn.GELU()`.
+    #[default]
+    Gelu,
+    /// tanh-approximated GELU: SigLIP (`gelu_pytorch_tanh`).
+    GeluTanh,
+    Silu,
+    Relu,
+}
+
+impl Activation {
+    /// All variants record a backward pass in candle.
+    pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Activation::Gelu => x.gelu_erf(),
+            Activation::GeluTanh => x.gelu(),
+            Activation::Silu => x.silu(),
+            Activation::Relu => x.relu(),
+        }
+    }
+}

@@ -1,0 +1,19 @@
+//! Differentiable building blocks on candle shared by every Pearl crate.
+//!
+//! `forward_t(x, train)`: `train == true` selects ops that record a backward pass (candle's fused
+//! softmax / norm / RoPE kernels record none); `train == false` may use the fused kernels.
+
+pub mod activation;
+pub mod adaln;
+pub mod attention;
+pub mod embed;
+pub mod gradcheck;
+pub mod linear;
+pub mod mlp;
+pub mod norm;
+pub mod rng;
+pub mod store;
+pub mod transformer;
+
+pub use candle_core::{DType, Device, Module, ModuleT, Result, Tensor, D};
+pub use candle_nn::VarBuilder;
