@@ -1,14 +1,18 @@
-pub fn add(left: u64, right: u64) -> u64 {
-    left + right
-}
+//! PearlVLA: the policy of paper Sec. 3 and App. A, in the order data flows through it:
+//! observation -> [`proprio`] + backbone (`pearl_backbone`) -> [`meta_query`] split ->
+//! [`refine`] loop (composer, world model (`pearl_world_model`), FutureEncoder, RefineNet,
+//! schedule) -> [`action_head`]; [`policy`] ties them together, [`config`] holds the presets.
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+pub mod action_head;
+pub mod blocks;
+pub mod meta_query;
+pub mod proprio;
+pub mod refine;
+pub mod config;
+pub mod params;
+pub mod policy;
 
-    #[test]
-    fn it_works() {
-        let result = add(2, 2);
-        assert_eq!(result, 4);
-    }
-}
+pub use config::PearlConfig;
+pub use policy::{ForwardOptions, PearlPolicy, PolicyInput, PolicyOutput};
+pub mod info;
+pub mod synthetic;

@@ -11,6 +11,7 @@ pub mod gradcheck;
 pub mod linear;
 pub mod mlp;
 pub mod norm;
+pub mod optim;
 pub mod rng;
 pub mod store;
 pub mod transformer;

@@ -29,12 +29,15 @@ struct Inner {
     vars: BTreeMap<String, Var>,
     frozen: BTreeMap<String, Tensor>,
     initialised: BTreeSet<String>,
+    /// Meta mode: name -> (shape, trainable); no storage is allocated.
+    meta: BTreeMap<String, (Vec<usize>, bool)>,
 }
 
 /// Parameter store shared by the `VarBuilder`s of one model.
 #[derive(Clone)]
 pub struct ParamStore {
     seed: u64,
+    meta: bool,
     trainable: Predicate,
     inner: Arc<Mutex<Inner>>,
 }
@@ -55,9 +58,29 @@ impl ParamStore {
     pub fn new(seed: u64, trainable: impl Fn(&str) -> bool + Send + Sync + 'static) -> Self {
         Self {
             seed,
+            meta: false,
             trainable: Arc::new(trainable),
             inner: Arc::new(Mutex::new(Inner::default())),
         }
+    }
+
+    /// Meta mode: builds a model without allocating its weights (each parameter is a stride-0
+    /// view of one zero), recording names and shapes. Used to count the 7B preset's parameters
+    /// from the very code that builds it, and to list weight names.
+    pub fn meta(trainable: impl Fn(&str) -> bool + Send + Sync + 'static) -> Self {
+        Self {
+            meta: true,
+            ..Self::new(0, trainable)
+        }
+    }
+
+    /// `(name, shape, trainable)` of every parameter requested so far in meta mode.
+    pub fn meta_params(&self) -> Vec<(String, Vec<usize>, bool)> {
+        self.lock()
+            .meta
+            .iter()
+            .map(|(k, (s, t))| (k.clone(), s.clone(), *t))
+            .collect()
     }
 
     /// Every parameter trainable (handy in tests).
@@ -184,6 +207,12 @@ impl ParamStore {
     /// Number of scalars in parameters whose names satisfy `keep` (trainable and frozen).
     pub fn count_where(&self, keep: impl Fn(&str) -> bool) -> usize {
         let g = self.lock();
+        let m: usize = g
+            .meta
+            .iter()
+            .filter(|(k, _)| keep(k))
+            .map(|(_, (s, _))| s.iter().product::<usize>())
+            .sum();
         let v: usize = g
             .vars
             .iter()
@@ -196,7 +225,7 @@ impl ParamStore {
             .filter(|(k, _)| keep(k))
             .map(|(_, t)| t.elem_count())
             .sum();
-        v + f
+        v + f + m
     }
 }
 
@@ -227,6 +256,16 @@ pub fn init_tensor(seed: u64, name: &str, shape: &Shape, init: Init, dtype: DTyp
 impl candle_nn::var_builder::SimpleBackend for ParamStore {
     fn get(&self, s: Shape, name: &str, h: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
         let mut g = self.lock();
+        if self.meta {
+            if let Some((shape, _)) = g.meta.get(name) {
+                if shape.as_slice() != s.dims() {
+                    candle_core::bail!("shape mismatch for `{name}`: {shape:?} vs {:?}", s.dims());
+                }
+            }
+            let trainable = (self.trainable)(name);
+            g.meta.insert(name.to_string(), (s.dims().to_vec(), trainable));
+            return Tensor::zeros((), dtype, dev)?.broadcast_as(s);
+        }
         if let Some(v) = g.vars.get(name) {
             return check_shape(name, v.as_tensor(), &s);
         }
@@ -268,7 +307,10 @@ impl candle_nn::var_builder::SimpleBackend for ParamStore {
 
     fn contains_tensor(&self, name: &str) -> bool {
         let g = self.lock();
-        g.vars.contains_key(name) || g.frozen.contains_key(name) || g.loaded.contains_key(name)
+        g.vars.contains_key(name)
+            || g.frozen.contains_key(name)
+            || g.loaded.contains_key(name)
+            || g.meta.contains_key(name)
     }
 }
 
@@ -302,6 +344,19 @@ mod tests {
         assert_eq!(y1.to_vec1::<f32>()?, y2.to_vec1::<f32>()?);
         assert_eq!(a.vars().len(), 1);
         assert_eq!(a.frozen().len(), 1);
+        Ok(())
+    }
+
+    #[test]
+    fn meta_mode_counts_without_allocating() -> anyhow::Result<()> {
+        let s = ParamStore::meta(|n| n.contains("lora"));
+        let vb = s.vb(DType::F32, &Device::Cpu);
+        let big = vb.pp("big").get((4096, 4096, 64), "weight")?;
+        assert_eq!(big.dims(), &[4096, 4096, 64]);
+        let _ = vb.pp("x.lora").get((3, 5), "w")?;
+        assert_eq!(s.count_where(|_| true), 4096 * 4096 * 64 + 15);
+        assert_eq!(s.count_where(|n| n.contains("lora")), 15);
+        assert_eq!(s.meta_params().iter().filter(|p| p.2).count(), 1);
         Ok(())
     }
 

@@ -1,14 +1,34 @@
-pub fn add(left: u64, right: u64) -> u64 {
-    left + right
-}
+//! CRG-PRL: Causal Refinement-Grouped Process-Reward RL (paper Sec. 3.5, App. B).
+//!
+//! The pieces are pure tensor functions and small traits, so the integrator wires them to the
+//! model (RefineNet / FutureEncoder / frozen WM) without this crate depending on it:
+//! - [`mdp`]: the inner MDP's fixed-variance Gaussian policy scale `sigma_k` and the SFT
+//!   write-back scale `c_k` (App. B.1);
+//! - [`branching`]: same-state local branching (App. B.2);
+//! - [`reward`]: the causal process reward, reward-source rule and world-model call count
+//!   (App. B.3), plus the [`reward::RewardScorer`] trait;
+//! - [`advantage`]: group-relative z-score advantage (App. B.4);
+//! - [`objective`]: PPO ratio / clipped loss, KL and edit guardrails, total loss (App. B.5-B.6);
+//! - [`robometer`]: a client of Robometer's own eval server; [`learned`]: a small in-project
+//!   progress/success scorer (CPU default); [`npy`]: the `.npy` codec Robometer's server reads.
+//!
+//! `docs/crgprl.md` maps each equation of App. B to a function here.
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+pub mod advantage;
+pub mod branching;
+pub mod config;
+pub mod npy;
+pub mod robometer;
 
-    #[test]
-    fn it_works() {
-        let result = add(2, 2);
-        assert_eq!(result, 4);
-    }
-}
+pub mod mdp;
+
+pub mod objective;
+pub mod reward;
+
+
+pub use advantage::{group_advantages, GroupAdvantages};
+pub use branching::{branch_actions, branch_latents, repeat_branches};
+pub use config::RlConfig;
+pub use mdp::{sigma_k, sigmas, WriteBackScale};
+pub use objective::{edit_penalty, edit_rms_diag, kl_guardrail, log_ratio, ppo_clip_loss, total_loss};
+pub use reward::{process_reward, reward_beta_index, wm_calls_per_sample, FrameRgb, FrameScores, RewardScorer};

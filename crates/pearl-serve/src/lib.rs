@@ -1,14 +1,88 @@
-pub fn add(left: u64, right: u64) -> u64 {
-    left + right
+//! Pearl policy server: one process, one port.
+//!
+//! * `/` — openpi's websocket protocol (works with the unmodified `openpi-client`):
+//!   a msgpack metadata frame on connect, then strict request -> reply msgpack frames.
+//! * `POST /act` — OpenVLA-OFT's `json_numpy` HTTP endpoint.
+//! * `GET /healthz`, `GET /stats`, `GET /metadata`.
+//!
+//! Requests from all clients are batched into one [`PolicyRunner::infer_batch`] call; the
+//! proprio history is kept per websocket connection / HTTP `session_id`. See
+//! `docs/serving.md` for the protocols, keys and limits.
+
+pub mod batcher;
+pub mod error;
+pub mod msgpack;
+pub mod obs;
+mod server;
+pub mod types;
+pub mod wire;
+
+use std::time::Duration;
+
+pub use batcher::StatsSnapshot;
+pub use error::{BadRequest, ServeError};
+pub use server::{serve, serve_with_shutdown, spawn, ServerHandle};
+pub use types::{ImageU8, Observation, PolicyInput, PolicyRunner, ServerMetadata};
+
+/// Server limits and batching knobs.
+#[derive(Clone, Debug, PartialEq)]
+pub struct ServerConfig {
+    /// Largest websocket message / HTTP body accepted (bytes). Larger ones are refused
+    /// (websocket: error text frame + close 1009; HTTP: 413).
+    pub max_request_bytes: usize,
+    /// A websocket with no message for this long is closed; an HTTP request whose headers or
+    /// body take longer to arrive is dropped.
+    pub idle_timeout: Duration,
+    /// How long the batcher waits for more requests after the first one of a batch.
+    pub batch_wait: Duration,
+    /// Most requests in one `infer_batch` call.
+    pub max_batch: usize,
+    /// Requests waiting for the batcher beyond this are refused as busy (HTTP 503).
+    pub max_queue: usize,
+    /// Largest accepted image side before the server resizes to `image_size`.
+    pub max_image_side: usize,
+    /// Concurrent TCP connections; more are closed on accept.
+    pub max_connections: usize,
+    /// HTTP `session_id` histories kept (least recently used ones are forgotten).
+    pub max_sessions: usize,
+    /// openpi behaviour: after an error text frame, close the websocket with 1011. With
+    /// `false` the connection keeps serving (its history is kept).
+    pub ws_close_on_error: bool,
+    /// How long shutdown waits for open connections to finish.
+    pub shutdown_grace: Duration,
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+impl Default for ServerConfig {
+    fn default() -> Self {
+        Self {
+            max_request_bytes: 8 << 20,
+            idle_timeout: Duration::from_secs(120),
+            batch_wait: Duration::from_millis(2),
+            max_batch: 8,
+            max_queue: 256,
+            max_image_side: 1024,
+            max_connections: 256,
+            max_sessions: 1024,
+            ws_close_on_error: true,
+            shutdown_grace: Duration::from_secs(5),
+        }
+    }
+}
 
-    #[test]
-    fn it_works() {
-        let result = add(2, 2);
-        assert_eq!(result, 4);
+impl ServerConfig {
+    /// Rejects unusable settings.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        anyhow::ensure!(self.max_request_bytes >= 1024, "max_request_bytes must be >= 1024");
+        anyhow::ensure!(
+            self.max_request_bytes <= u32::MAX as usize,
+            "max_request_bytes must fit in 32 bits"
+        );
+        anyhow::ensure!(!self.idle_timeout.is_zero(), "idle_timeout must be > 0");
+        anyhow::ensure!(self.max_batch >= 1, "max_batch must be >= 1");
+        anyhow::ensure!(self.max_queue >= 1, "max_queue must be >= 1");
+        anyhow::ensure!(self.max_image_side >= 1, "max_image_side must be >= 1");
+        anyhow::ensure!(self.max_connections >= 1, "max_connections must be >= 1");
+        anyhow::ensure!(self.max_sessions >= 1, "max_sessions must be >= 1");
+        Ok(())
     }
 }

@@ -1,14 +1,11 @@
-pub fn add(left: u64, right: u64) -> u64 {
-    left + right
-}
+//! Training utilities for Pearl: the SFT objective (paper Sec. 3.4), metrics logging and plots,
+//! a progress bar and atomic checkpoint I/O. The optimizer and learning-rate schedule live in
+//! `pearl_nn::optim` (re-exported here).
 
-#[cfg(test)]
-mod tests {
-    use super::*;
+pub mod checkpoint_io;
+pub mod losses;
+pub mod metrics;
+pub mod plot;
+pub mod progress;
 
-    #[test]
-    fn it_works() {
-        let result = add(2, 2);
-        assert_eq!(result, 4);
-    }
-}
+pub use pearl_nn::optim::{clip_grad_norm, grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup};

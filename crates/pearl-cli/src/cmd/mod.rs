@@ -1,0 +1,2 @@
+pub mod act;
+pub mod info;

@@ -1,0 +1,182 @@
+//! `PearlConfig`: every hyper-parameter of paper Tables 6 and 9, with two named presets that
+//! share all code: `openvla-7b` (the paper) and `small` (same modules, CPU-sized).
+
+use pearl_backbone::config::PrismaticConfig;
+use pearl_world_model::UwmConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::action_head::ActionHeadConfig;
+use crate::meta_query::MetaQueryConfig;
+use crate::proprio::ProprioConfig;
+use crate::refine::RefineConfig;
+
+/// Supervised-stage optimisation and objective (Table 9, "Optimization" and "Objective").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainingConfig {
+    pub lr: f64,
+    pub warmup_steps: usize,
+    pub weight_decay: f64,
+    pub grad_clip: f64,
+    pub batch_size: usize,
+    pub steps: usize,
+    /// lambda_mse (25), on normalised actions.
+    pub lambda_mse: f64,
+    /// T_warm of omega(n) = min(1, n / T_warm), applied to the MSE term only (1000).
+    pub mse_warmup_steps: usize,
+    pub lambda_dct: f64,
+    pub dct_freq_split: f64,
+    pub lambda_align: f64,
+}
+
+impl TrainingConfig {
+    pub fn paper() -> Self {
+        Self {
+            lr: 2e-4,
+            warmup_steps: 200,
+            weight_decay: 0.01,
+            grad_clip: 1.0,
+            batch_size: 32,
+            steps: 20_000,
+            lambda_mse: 25.0,
+            mse_warmup_steps: 1000,
+            lambda_dct: 0.1,
+            dct_freq_split: 0.125,
+            lambda_align: 1.0,
+        }
+    }
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct PearlConfig {
+    pub preset: String,
+    /// Policy input size (third-person and wrist), px.
+    pub image_size: usize,
+    /// Dataset feature keys of the cameras, in the order the backbone reads them.
+    pub cameras: Vec<String>,
+    pub backbone: PrismaticConfig,
+    pub proprio: ProprioConfig,
+    pub meta_queries: MetaQueryConfig,
+    pub refine: RefineConfig,
+    pub world_model: UwmConfig,
+    pub action_head: ActionHeadConfig,
+    pub training: TrainingConfig,
+}
+
+pub const PRESETS: [&str; 2] = ["openvla-7b", "small"];
+
+fn default_cameras() -> Vec<String> {
+    vec!["observation.images.image".into(), "observation.images.wrist_image".into()]
+}
+
+impl PearlConfig {
+    /// The paper: OpenVLA-7B + UWM + SDXL VAE, 224 px, 8 x 7-D proprio, K = 4, H = 8, 7-D actions.
+    pub fn openvla_7b() -> Self {
+        Self {
+            preset: "openvla-7b".into(),
+            image_size: 224,
+            cameras: default_cameras(),
+            backbone: PrismaticConfig::paper(),
+            proprio: ProprioConfig { state_dim: 7, history: 8, width: 256, layers: 1, heads: 4, mlp_ratio: 4 },
+            meta_queries: MetaQueryConfig::default(),
+            refine: RefineConfig::paper(),
+            world_model: UwmConfig::paper(),
+            action_head: ActionHeadConfig { horizon: 8, action_dim: 7, layers: 2, heads: 12, mlp_ratio: 4 },
+            training: TrainingConfig::paper(),
+        }
+    }
+
+    /// CPU preset: same modules; 64 px, LLM width 128, bottleneck 128, DiT depth 2 (see
+    /// docs/architecture.md for the numbers and why). LIBERO's 7-D actions / 8-D state by default.
+    pub fn small() -> Self {
+        Self {
+            preset: "small".into(),
+            image_size: 64,
+            cameras: default_cameras(),
+            backbone: PrismaticConfig::small(),
+            proprio: ProprioConfig { state_dim: 8, history: 8, width: 64, layers: 1, heads: 4, mlp_ratio: 4 },
+            meta_queries: MetaQueryConfig::default(),
+            refine: RefineConfig::small(),
+            world_model: UwmConfig::small(7),
+            action_head: ActionHeadConfig { horizon: 8, action_dim: 7, layers: 2, heads: 4, mlp_ratio: 4 },
+            training: TrainingConfig::paper(),
+        }
+    }
+
+    pub fn preset(name: &str) -> anyhow::Result<Self> {
+        match name {
+            "openvla-7b" | "paper" => Ok(Self::openvla_7b()),
+            "small" => Ok(Self::small()),
+            other => anyhow::bail!("unknown preset `{other}` (known: {})", PRESETS.join(", ")),
+        }
+    }
+
+    /// Set action/state dimensions from a dataset (Meta-World: 4 / 4, LIBERO: 7 / 8).
+    pub fn with_dims(mut self, action_dim: usize, state_dim: usize) -> Self {
+        self.action_head.action_dim = action_dim;
+        self.world_model.action_dim = action_dim;
+        self.proprio.state_dim = state_dim;
+        self
+    }
+
+    pub fn with_vocab(mut self, vocab_size: usize) -> Self {
+        self.backbone.llm.vocab_size = vocab_size;
+        self
+    }
+
+    /// Check that the pieces fit; the error names the offending fields.
+    pub fn validate(&self) -> anyhow::Result<()> {
+        self.backbone.validate()?;
+        self.world_model.validate()?;
+        let r = &self.refine;
+        if r.dim % r.heads != 0 {
+            anyhow::bail!("refine.dim {} is not divisible by refine.heads {}", r.dim, r.heads);
+        }
+        if r.k > r.timesteps.len() {
+            anyhow::bail!("refine.k = {} exceeds the {} residual timesteps", r.k, r.timesteps.len());
+        }
+        if self.world_model.cond_dim() % r.query_slots != 0 {
+            anyhow::bail!(
+                "world-model condition width {} is not divisible by refine.query_slots {}",
+                self.world_model.cond_dim(),
+                r.query_slots
+            );
+        }
+        if self.cameras.len() != self.world_model.num_views {
+            anyhow::bail!("{} cameras but the world model has {} views", self.cameras.len(), self.world_model.num_views);
+        }
+        if self.backbone.n_meta_queries != self.meta_queries.total() {
+            anyhow::bail!(
+                "backbone.n_meta_queries {} != meta_queries.num_visual + num_plan = {}",
+                self.backbone.n_meta_queries,
+                self.meta_queries.total()
+            );
+        }
+        Ok(())
+    }
+
+    pub fn to_json(&self) -> anyhow::Result<String> {
+        Ok(serde_json::to_string_pretty(self)?)
+    }
+
+    pub fn from_json(s: &str) -> anyhow::Result<Self> {
+        let c: Self = serde_json::from_str(s).map_err(|e| anyhow::anyhow!("invalid Pearl config: {e}"))?;
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn presets_validate_and_round_trip() -> anyhow::Result<()> {
+        for name in PRESETS {
+            let c = PearlConfig::preset(name)?;
+            c.validate()?;
+            assert_eq!(PearlConfig::from_json(&c.to_json()?)?, c);
+        }
+        assert!(PearlConfig::preset("tiny").is_err());
+        Ok(())
+    }
+}

@@ -1,0 +1,167 @@
+//! `PearlPolicy`: observation -> action chunk, reading top to bottom like Figure 2 of the paper.
+
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Result, Tensor};
+use candle_nn::VarBuilder;
+use pearl_backbone::prismatic::{ExtraTokens, PrismaticBackbone};
+use pearl_nn::rng::Rng;
+use pearl_world_model::{CodecConfig, LatentWorldModel, RolloutNoise, Uwm};
+
+use crate::action_head::ActionHead;
+use crate::config::PearlConfig;
+use crate::meta_query::{MetaQueries, MetaQuerySplit};
+use crate::proprio::ProprioEncoder;
+use crate::refine::composer::WorldQueryComposer;
+use crate::refine::future_encoder::FutureEncoder;
+use crate::refine::refine_net::RefineNet;
+use crate::refine::rollout::{RefineTrace, RefinementLoop};
+use crate::refine::schedule::RefineSchedule;
+
+/// One batch of observations, already preprocessed.
+#[derive(Clone, Debug)]
+pub struct PolicyInput {
+    /// (B, cameras, 3, S, S) in [0, 1].
+    pub images: Tensor,
+    /// (B, P, state_dim), normalised, oldest first.
+    pub proprio: Tensor,
+    /// (B, L) prompt token ids without BOS, right-padded.
+    pub text_ids: Tensor,
+    /// Real prompt length of each row (empty: all L).
+    pub text_len: Vec<usize>,
+}
+
+/// Options of one forward.
+#[derive(Clone, Copy, Debug)]
+pub struct ForwardOptions {
+    /// Refinement rounds K (0 decodes z_0 directly).
+    pub k: usize,
+    /// Differentiable ops (training) instead of fused kernels (inference).
+    pub train: bool,
+    /// Add the initial plan noise (App. A). On in training and, as in the paper, at inference.
+    pub plan_noise: bool,
+}
+
+/// Action chunk and the full refinement trace.
+#[derive(Clone, Debug)]
+pub struct PolicyOutput {
+    /// (B, H, action_dim), normalised units.
+    pub actions: Tensor,
+    pub trace: RefineTrace,
+}
+
+pub type SharedWorldModel = Arc<dyn LatentWorldModel + Send + Sync>;
+
+pub struct PearlPolicy {
+    cfg: PearlConfig,
+    backbone: PrismaticBackbone,
+    proprio: ProprioEncoder,
+    meta_queries: MetaQueries,
+    split: MetaQuerySplit,
+    refine: RefinementLoop,
+    action_head: ActionHead,
+    world_model: SharedWorldModel,
+}
+
+/// Build the frozen world model of a config at `vb` (its UWM root).
+pub fn build_world_model(cfg: &PearlConfig, vb: VarBuilder) -> anyhow::Result<SharedWorldModel> {
+    Ok(match &cfg.world_model.codec {
+        CodecConfig::Small(_) => Arc::new(Uwm::small(&cfg.world_model, vb)?),
+        CodecConfig::SdxlKl { .. } => Arc::new(Uwm::sdxl(&cfg.world_model, vb)?),
+    })
+}
+
+impl PearlPolicy {
+    /// Build every module with weight names rooted at `vb` (the world model under `world_model.`).
+    pub fn new(cfg: &PearlConfig, vb: VarBuilder) -> anyhow::Result<Self> {
+        let world_model = build_world_model(cfg, vb.pp("world_model"))?;
+        Self::with_world_model(cfg, vb, world_model)
+    }
+
+    /// Build around an already loaded (frozen) world model.
+    pub fn with_world_model(cfg: &PearlConfig, vb: VarBuilder, world_model: SharedWorldModel) -> anyhow::Result<Self> {
+        cfg.validate()?;
+        let hidden = cfg.backbone.llm.hidden_size;
+        let r = &cfg.refine;
+        let wm = &cfg.world_model;
+        let refine = RefinementLoop {
+            schedule: RefineSchedule::new(r)?,
+            composer: WorldQueryComposer::new(r, wm.cond_dim(), vb.clone())?,
+            future_encoder: FutureEncoder::new(r, wm.patch_dim(), wm.num_patch_tokens(), vb.pp("future_encoder"))?,
+            refine_net: RefineNet::new(r, vb.pp("refine_net"))?,
+            patch: wm.patch,
+            detach_world_model: r.detach_world_model,
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            backbone: PrismaticBackbone::new(&cfg.backbone, vb.clone())?,
+            proprio: ProprioEncoder::new(&cfg.proprio, hidden, vb.pp("proprio_encoder"))?,
+            meta_queries: MetaQueries::new(&cfg.meta_queries, hidden, vb.pp("meta_queries"))?,
+            split: MetaQuerySplit::new(&cfg.meta_queries, hidden, r.dim, vb.pp("meta_query_bottleneck"))?,
+            refine,
+            action_head: ActionHead::new(&cfg.action_head, r.dim, r.modulation_init_std, vb.pp("action_head"))?,
+            world_model,
+        })
+    }
+
+    pub fn config(&self) -> &PearlConfig {
+        &self.cfg
+    }
+    pub fn world_model(&self) -> &SharedWorldModel {
+        &self.world_model
+    }
+    pub fn refinement(&self) -> &RefinementLoop {
+        &self.refine
+    }
+    pub fn action_head(&self) -> &ActionHead {
+        &self.action_head
+    }
+
+    /// Backbone pass (Sec. 3.2): `[BOS][vision][proprio][text][meta_query]` under the prefix-LM
+    /// mask, then the meta-query split (Eq. (1)) into `(z_vis, z~_0)`.
+    pub fn encode(&self, input: &PolicyInput, train: bool) -> Result<(Tensor, Tensor)> {
+        let b = input.images.dim(0)?;
+        let extra = ExtraTokens {
+            proprio: self.proprio.forward_t(&input.proprio, train)?,
+            meta_queries: self.meta_queries.expand(b)?,
+        };
+        let h_meta = self.backbone.forward_t(&input.images, &input.text_ids, &input.text_len, &extra, train)?;
+        self.split.split(&h_meta, train)
+    }
+
+    /// The full policy forward. `rng` draws the plan noise eps and the world model's rollout
+    /// template eps_o, so a fixed seed gives fixed actions.
+    pub fn forward(&self, input: &PolicyInput, opts: ForwardOptions, rng: &mut Rng) -> Result<PolicyOutput> {
+        let (z_vis, z_tilde0) = self.encode(input, opts.train)?;
+        let b = z_vis.dim(0)?;
+        let z_0 = if opts.plan_noise {
+            let eps = rng.randn(z_tilde0.shape(), z_tilde0.dtype(), z_tilde0.device())?;
+            self.refine.schedule.init_plan(&z_tilde0, &eps)?
+        } else {
+            z_tilde0.clone()
+        };
+        let noise = if opts.k > 0 { Some(self.rollout_noise(b, rng, z_vis.dtype())?) } else { None };
+        let trace = self.refine.run(self.world_model.as_ref(), &z_vis, &z_tilde0, &z_0, opts.k, noise.as_ref(), opts.train)?;
+        let actions = self.action_head.forward_t(&trace.z_final, opts.train)?;
+        Ok(PolicyOutput { actions, trace })
+    }
+
+    /// A rollout-noise template for `batch` rows.
+    pub fn rollout_noise(&self, batch: usize, rng: &mut Rng, dtype: DType) -> Result<RolloutNoise> {
+        self.world_model.rollout_noise(batch, rng)?.to_dtype(dtype)
+    }
+
+    /// Teacher condition `q*_wm` (Sec. 3.4) from the frozen WM observation encoder on the
+    /// 2-frame x 2-view window (B, V*F, 3, S, S); no gradient.
+    pub fn teacher_condition(&self, window: &Tensor) -> Result<Tensor> {
+        Ok(self.world_model.encode_condition(window, false)?.detach())
+    }
+
+    pub fn device(&self) -> Device {
+        self.action_head_device()
+    }
+
+    fn action_head_device(&self) -> Device {
+        self.refine.composer.beta().device().clone()
+    }
+}

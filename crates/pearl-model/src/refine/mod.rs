@@ -1,0 +1,78 @@
+//! The refinement loop (paper Sec. 3.2-3.3, App. A):
+//! `z_k -> q_k -> o_k -> s_k -> delta_k -> z_{k+1}` for K rounds.
+//!
+//! - [`schedule`]: squared-cosine schedule, plan noise `z_0` and write-back weights `w_k`.
+//! - [`composer`]: world query `q_k = q_anchor + beta_k P_plan(z_k)`.
+//! - world model call `o_k = WM_frozen(q_k; eps_o)`: `pearl_world_model`.
+//! - [`future_encoder`]: `s_k = FutureEncoder(o_k)`.
+//! - [`refine_net`]: `delta_k = RefineNet(z_k, s_k, e_k)`.
+//! - [`rollout`]: the loop itself and its per-round trace.
+
+pub mod composer;
+pub mod future_encoder;
+pub mod refine_net;
+pub mod rollout;
+pub mod schedule;
+
+use serde::{Deserialize, Serialize};
+
+/// Latent-refinement hyper-parameters (Table 9, "Latent refinement").
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct RefineConfig {
+    /// Refinement bottleneck width D (768).
+    pub dim: usize,
+    /// Default number of rounds K (4); the forward takes K at run time (0..=timesteps.len()).
+    pub k: usize,
+    /// Length of the refinement noise schedule (1000, squared cosine).
+    pub schedule_steps: usize,
+    /// t* of the initial plan noise (50).
+    pub plan_noise_t: usize,
+    /// Residual timesteps t_k (100, 80, 60, 40): w_k = sqrt(1 - abar_{t_k}).
+    pub timesteps: Vec<usize>,
+    /// Initial value of every composer coefficient beta_k (0.1).
+    pub beta_init: f64,
+    /// Slots of the world-query projectors: the condition is `slots x (cond_dim / slots)`.
+    pub query_slots: usize,
+    pub heads: usize,
+    pub mlp_ratio: usize,
+    /// RefineNet depth (4 layers shared across rounds).
+    pub refine_layers: usize,
+    /// FutureEncoder depth and number of summary tokens.
+    pub future_layers: usize,
+    pub future_summary_tokens: usize,
+    /// Std of AdaLN modulation weights at init ("initialised close to zero").
+    pub modulation_init_std: f64,
+    /// Stop gradients at the world model output (the paper lets them flow into q_k).
+    pub detach_world_model: bool,
+}
+
+impl RefineConfig {
+    pub fn paper() -> Self {
+        Self {
+            dim: 768,
+            k: 4,
+            schedule_steps: 1000,
+            plan_noise_t: 50,
+            timesteps: vec![100, 80, 60, 40],
+            beta_init: 0.1,
+            query_slots: 4,
+            heads: 12,
+            mlp_ratio: 4,
+            refine_layers: 4,
+            future_layers: 2,
+            future_summary_tokens: 8,
+            modulation_init_std: 1e-3,
+            detach_world_model: false,
+        }
+    }
+
+    /// Same schedule and depths as the paper; width 128 so a CPU step stays near a second.
+    pub fn small() -> Self {
+        Self {
+            dim: 128,
+            heads: 4,
+            future_summary_tokens: 4,
+            ..Self::paper()
+        }
+    }
+}

@@ -1,0 +1,586 @@
+//! The HTTP/websocket front end and the accept loop.
+
+use std::collections::HashMap;
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
+use std::time::Instant;
+
+use axum::body::{Body, Bytes};
+use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
+use axum::extract::State;
+use axum::http::{header, Request, StatusCode};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::Router;
+use hyper_util::rt::{TokioIo, TokioTimer};
+use hyper_util::service::TowerToHyperService;
+use tokio::net::TcpListener;
+use tokio::sync::{mpsc, oneshot, watch, Semaphore};
+
+use crate::batcher::{Batcher, JobOutput, Stats};
+use crate::error::{BadRequest, ServeError};
+use crate::msgpack::{self, DecodeLimits, Encoder};
+use crate::obs::{self, History, ParseLimits};
+use crate::types::{PolicyRunner, ServerMetadata};
+use crate::wire::{self, Field};
+use crate::ServerConfig;
+
+/// Websocket close codes (RFC 6455).
+const CLOSE_NORMAL: u16 = 1000;
+const CLOSE_GOING_AWAY: u16 = 1001;
+const CLOSE_TOO_BIG: u16 = 1009;
+const CLOSE_INTERNAL: u16 = 1011;
+
+struct Sessions {
+    map: HashMap<String, (History, u64)>,
+    clock: u64,
+}
+
+struct AppState {
+    meta: ServerMetadata,
+    cfg: ServerConfig,
+    batcher: Batcher,
+    stats: Arc<Stats>,
+    sessions: Mutex<Sessions>,
+    metadata_frame: Bytes,
+    shutdown: watch::Receiver<bool>,
+    /// Held by every connection / session task (through the state); shutdown waits until
+    /// all clones are gone.
+    _alive: mpsc::Sender<()>,
+}
+
+impl AppState {
+    fn limits(&self) -> ParseLimits {
+        ParseLimits {
+            max_image_side: self.cfg.max_image_side,
+        }
+    }
+
+    /// Runs `f` on the history of HTTP session `id`, creating it (and evicting the least
+    /// recently used one beyond `max_sessions`).
+    fn with_session<T>(&self, id: &str, f: impl FnOnce(&mut History) -> T) -> T {
+        let mut s = self.sessions.lock().unwrap_or_else(|p| p.into_inner());
+        s.clock += 1;
+        let now = s.clock;
+        if !s.map.contains_key(id) && s.map.len() >= self.cfg.max_sessions {
+            if let Some(oldest) = s
+                .map
+                .iter()
+                .min_by_key(|(_, (_, t))| *t)
+                .map(|(k, _)| k.clone())
+            {
+                s.map.remove(&oldest);
+            }
+        }
+        let entry = s
+            .map
+            .entry(id.to_string())
+            .or_insert_with(|| (History::new(self.meta.history), now));
+        entry.1 = now;
+        f(&mut entry.0)
+    }
+}
+
+/// Encodes the metadata frame: the [`ServerMetadata`] fields plus `observation_keys`,
+/// `max_request_bytes` and `protocol`.
+fn metadata_frame(meta: &ServerMetadata, cfg: &ServerConfig) -> Vec<u8> {
+    let mut e = Encoder::new();
+    e.map_len(12);
+    e.str("action_horizon");
+    e.uint(meta.action_horizon as u64);
+    e.str("action_dim");
+    e.uint(meta.action_dim as u64);
+    e.str("k");
+    e.uint(meta.k as u64);
+    e.str("state_dim");
+    e.uint(meta.state_dim as u64);
+    e.str("history");
+    e.uint(meta.history as u64);
+    e.str("image_size");
+    e.uint(meta.image_size as u64);
+    e.str("cameras");
+    e.array_len(meta.cameras.len());
+    for c in &meta.cameras {
+        e.str(c);
+    }
+    e.str("observation_keys");
+    let keys = meta.observation_keys();
+    e.array_len(keys.len());
+    for k in &keys {
+        e.str(k);
+    }
+    e.str("model");
+    e.str(&meta.model);
+    e.str("max_request_bytes");
+    e.uint(cfg.max_request_bytes as u64);
+    e.str("max_batch");
+    e.uint(cfg.max_batch as u64);
+    e.str("protocol");
+    e.str("openpi-websocket");
+    e.buf
+}
+
+/// Encodes one openpi reply: `actions` (H x A `<f4` ndarray), `policy_timing`,
+/// `server_timing`.
+fn encode_reply(out: &JobOutput, action_dim: usize, server_ms: f64, prev_total_ms: Option<f64>) -> Vec<u8> {
+    let h = out.actions.len();
+    let mut data = Vec::with_capacity(h * action_dim * 4);
+    for row in &out.actions {
+        for v in row {
+            data.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    let mut e = Encoder::new();
+    e.map_len(3);
+    e.str("actions");
+    e.ndarray("<f4", &[h, action_dim], &data);
+    e.str("policy_timing");
+    e.map_len(1);
+    e.str("infer_ms");
+    e.f64(out.infer_ms);
+    e.str("server_timing");
+    e.map_len(if prev_total_ms.is_some() { 4 } else { 3 });
+    e.str("infer_ms");
+    e.f64(server_ms);
+    e.str("queue_ms");
+    e.f64(out.queue_ms);
+    e.str("batch_size");
+    e.uint(out.batch_size as u64);
+    if let Some(p) = prev_total_ms {
+        e.str("prev_total_ms");
+        e.f64(p);
+    }
+    e.buf
+}
+
+fn ack(what: &str) -> Vec<u8> {
+    let mut e = Encoder::new();
+    e.map_len(1);
+    e.str("__ack__");
+    e.str(what);
+    e.buf
+}
+
+fn as_map(f: Field) -> Result<Vec<(String, Field)>, BadRequest> {
+    match f {
+        Field::Map(m) => Ok(m),
+        other => Err(BadRequest::new(format!(
+            "the request must be a map of observation keys, got a {}",
+            other.kind()
+        ))),
+    }
+}
+
+/// One websocket request -> reply bytes.
+async fn ws_request(
+    st: &AppState,
+    bytes: &[u8],
+    hist: &mut History,
+    t0: Instant,
+    prev_total_ms: Option<f64>,
+) -> Result<Vec<u8>, ServeError> {
+    let v = msgpack::decode(bytes, DecodeLimits::default())
+        .map_err(|e| BadRequest::new(format!("not a valid msgpack message: {e}")))?;
+    let map = as_map(wire::from_msgpack(v)?)?;
+    // Control messages of openpi forks (`episode_start` / `episode_end`): acknowledged; both
+    // start a fresh history.
+    if let Some((_, ctrl)) = map.iter().find(|(k, _)| k == "__ctrl__") {
+        hist.reset();
+        let what = match ctrl {
+            Field::Str(s) if s == "episode_start" || s == "episode_end" => s.as_str(),
+            _ => "ignored",
+        };
+        return Ok(ack(what));
+    }
+    let req = obs::parse_request(&map, &st.meta, st.limits())?;
+    let input = obs::to_input(req, hist);
+    let out = st.batcher.submit(input).await?;
+    let server_ms = t0.elapsed().as_secs_f64() * 1000.0;
+    Ok(encode_reply(&out, st.meta.action_dim, server_ms, prev_total_ms))
+}
+
+/// Resolves once shutdown is signalled (or the signal is gone).
+async fn stopped(rx: &mut watch::Receiver<bool>) {
+    let _ = rx.wait_for(|s| *s).await;
+}
+
+async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
+    let _ = socket
+        .send(Message::Close(Some(CloseFrame {
+            code,
+            reason: reason.into(),
+        })))
+        .await;
+}
+
+async fn ws_session(mut socket: WebSocket, st: Arc<AppState>) {
+    st.stats.ws_connections.fetch_add(1, Ordering::Relaxed);
+    st.stats.ws_active.fetch_add(1, Ordering::Relaxed);
+    ws_loop(&mut socket, &st).await;
+    st.stats.ws_active.fetch_sub(1, Ordering::Relaxed);
+}
+
+async fn ws_loop(socket: &mut WebSocket, st: &AppState) {
+    if socket
+        .send(Message::Binary(st.metadata_frame.clone()))
+        .await
+        .is_err()
+    {
+        return;
+    }
+    let mut hist = History::new(st.meta.history);
+    let mut shutdown = st.shutdown.clone();
+    let mut prev_total_ms = None;
+    loop {
+        let next = tokio::select! {
+            r = tokio::time::timeout(st.cfg.idle_timeout, socket.recv()) => r,
+            _ = stopped(&mut shutdown) => {
+                close(socket, CLOSE_GOING_AWAY, "server shutting down").await;
+                return;
+            }
+        };
+        let msg = match next {
+            Err(_) => {
+                close(socket, CLOSE_NORMAL, "idle timeout").await;
+                return;
+            }
+            Ok(None) => return,
+            Ok(Some(Err(e))) => {
+                // Oversized frames/messages and protocol violations land here.
+                let text = format!("websocket error: {e}");
+                let too_big = text.contains("too long") || text.contains("too big");
+                st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+                let msg = if too_big {
+                    format!(
+                        "request too large: messages are limited to {} bytes ({e})",
+                        st.cfg.max_request_bytes
+                    )
+                } else {
+                    text
+                };
+                let _ = socket.send(Message::Text(msg.into())).await;
+                let code = if too_big { CLOSE_TOO_BIG } else { CLOSE_INTERNAL };
+                close(socket, code, "error, message included in previous frame").await;
+                return;
+            }
+            Ok(Some(Ok(m))) => m,
+        };
+        let t0 = Instant::now();
+        let result = match msg {
+            Message::Binary(b) => ws_request(st, &b, &mut hist, t0, prev_total_ms).await,
+            Message::Text(_) => Err(ServeError::Bad(BadRequest::new(
+                "expected a binary msgpack frame, got a text frame".to_string(),
+            ))),
+            Message::Ping(_) | Message::Pong(_) => continue,
+            Message::Close(_) => return,
+        };
+        match result {
+            Ok(reply) => {
+                if socket.send(Message::Binary(reply.into())).await.is_err() {
+                    return;
+                }
+                prev_total_ms = Some(t0.elapsed().as_secs_f64() * 1000.0);
+            }
+            Err(e) => {
+                if matches!(e, ServeError::Bad(_)) {
+                    st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+                }
+                if socket.send(Message::Text(e.to_string().into())).await.is_err() {
+                    return;
+                }
+                if st.cfg.ws_close_on_error {
+                    close(
+                        socket,
+                        CLOSE_INTERNAL,
+                        "error, message included in previous frame",
+                    )
+                    .await;
+                    return;
+                }
+            }
+        }
+    }
+}
+
+async fn ws_route(
+    State(st): State<Arc<AppState>>,
+    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> Response {
+    match ws {
+        Ok(ws) => {
+            let max = st.cfg.max_request_bytes;
+            ws.max_message_size(max)
+                .max_frame_size(max)
+                .on_upgrade(move |socket| ws_session(socket, st))
+        }
+        Err(_) => json_error(
+            StatusCode::BAD_REQUEST,
+            "this is a policy server: connect a websocket to / (openpi protocol) or POST /act \
+             (OpenVLA-OFT json_numpy)",
+        ),
+    }
+}
+
+fn json_error(status: StatusCode, msg: &str) -> Response {
+    (
+        status,
+        [(header::CONTENT_TYPE, "application/json")],
+        serde_json::json!({ "error": msg }).to_string(),
+    )
+        .into_response()
+}
+
+fn serve_error(st: &AppState, e: &ServeError) -> Response {
+    if matches!(e, ServeError::Bad(_) | ServeError::TooLarge(_)) {
+        st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+    }
+    let status =
+        StatusCode::from_u16(e.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+    json_error(status, &e.to_string())
+}
+
+async fn read_body(st: &AppState, req: Request<Body>) -> Result<Bytes, ServeError> {
+    let max = st.cfg.max_request_bytes;
+    let declared = req
+        .headers()
+        .get(header::CONTENT_LENGTH)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.parse::<u64>().ok());
+    if declared.is_some_and(|n| n > max as u64) {
+        return Err(ServeError::TooLarge(format!(
+            "body is limited to {max} bytes"
+        )));
+    }
+    match tokio::time::timeout(st.cfg.idle_timeout, axum::body::to_bytes(req.into_body(), max))
+        .await
+    {
+        Err(_) => Err(ServeError::Bad(BadRequest::new(
+            "timed out reading the request body".to_string(),
+        ))),
+        Ok(Err(e)) => {
+            let mut src: Option<&(dyn std::error::Error + 'static)> = Some(&e);
+            while let Some(s) = src {
+                if s.is::<http_body_util::LengthLimitError>() {
+                    return Err(ServeError::TooLarge(format!(
+                        "body is limited to {max} bytes"
+                    )));
+                }
+                src = s.source();
+            }
+            Err(ServeError::Bad(BadRequest::new(format!(
+                "could not read the body: {e}"
+            ))))
+        }
+        Ok(Ok(b)) => Ok(b),
+    }
+}
+
+/// OpenVLA-OFT `POST /act`.
+async fn act_route(State(st): State<Arc<AppState>>, req: Request<Body>) -> Response {
+    match act(&st, req).await {
+        Ok(r) => r,
+        Err(e) => serve_error(&st, &e),
+    }
+}
+
+async fn act(st: &AppState, req: Request<Body>) -> Result<Response, ServeError> {
+    let body = read_body(st, req).await?;
+    let mut json: serde_json::Value = serde_json::from_slice(&body)
+        .map_err(|e| BadRequest::new(format!("body is not valid JSON: {e}")))?;
+    // OFT's "double-encoded" form: {"encoded": "<json_numpy string>"}, answered the same way.
+    let double = match &json {
+        serde_json::Value::Object(o) if o.len() == 1 && o.contains_key("encoded") => {
+            match &o["encoded"] {
+                serde_json::Value::String(s) => {
+                    let inner = serde_json::from_str(s).map_err(|e| {
+                        BadRequest::new(format!("`encoded` is not valid JSON: {e}"))
+                    })?;
+                    json = inner;
+                    true
+                }
+                _ => return Err(BadRequest::new("`encoded` must be a string".into()).into()),
+            }
+        }
+        _ => false,
+    };
+    let map = as_map(wire::from_json(json)?)?;
+    let req = obs::parse_request(&map, &st.meta, st.limits())?;
+    let sid = req.session_id.clone().unwrap_or_default();
+    let input = st.with_session(&sid, |h| obs::to_input(req, h));
+    let out = st.batcher.submit(input).await?;
+    let a = st.meta.action_dim;
+    let list: Vec<serde_json::Value> = out
+        .actions
+        .iter()
+        .map(|row| wire::json_numpy_f32(row, &[a]))
+        .collect();
+    let list = serde_json::Value::Array(list);
+    let body = if double {
+        serde_json::Value::String(list.to_string()).to_string()
+    } else {
+        list.to_string()
+    };
+    Ok((
+        StatusCode::OK,
+        [(header::CONTENT_TYPE, "application/json")],
+        body,
+    )
+        .into_response())
+}
+
+fn router(st: Arc<AppState>) -> Router {
+    Router::new()
+        .route("/", get(ws_route))
+        .route("/act", post(act_route))
+        .route("/healthz", get(|| async { "OK\n" }))
+        .route(
+            "/stats",
+            get(|State(st): State<Arc<AppState>>| async move {
+                axum::Json(st.stats.snapshot())
+            }),
+        )
+        .route(
+            "/metadata",
+            get(|State(st): State<Arc<AppState>>| async move { axum::Json(st.meta.clone()) }),
+        )
+        .fallback(|| async { json_error(StatusCode::NOT_FOUND, "no such endpoint") })
+        .with_state(st)
+}
+
+/// Serves until the process ends. See [`serve_with_shutdown`].
+pub async fn serve(
+    runner: Arc<dyn PolicyRunner>,
+    cfg: ServerConfig,
+    listener: TcpListener,
+) -> anyhow::Result<()> {
+    serve_with_shutdown(runner, cfg, listener, std::future::pending()).await
+}
+
+/// Serves until `shutdown` completes, then stops accepting, closes websockets with 1001,
+/// lets in-flight HTTP requests finish and returns (after at most `cfg.shutdown_grace`).
+pub async fn serve_with_shutdown<F>(
+    runner: Arc<dyn PolicyRunner>,
+    cfg: ServerConfig,
+    listener: TcpListener,
+    shutdown: F,
+) -> anyhow::Result<()>
+where
+    F: Future<Output = ()> + Send,
+{
+    cfg.validate()?;
+    let meta = runner.metadata();
+    meta.validate()?;
+    let stats = Arc::new(Stats::default());
+    let batcher = Batcher::spawn(
+        runner,
+        meta.clone(),
+        stats.clone(),
+        cfg.batch_wait,
+        cfg.max_batch,
+        cfg.max_queue,
+    );
+    let (sd_tx, sd_rx) = watch::channel(false);
+    let (alive_tx, mut alive_rx) = mpsc::channel::<()>(1);
+    let st = Arc::new(AppState {
+        metadata_frame: metadata_frame(&meta, &cfg).into(),
+        meta,
+        cfg: cfg.clone(),
+        batcher,
+        stats: stats.clone(),
+        sessions: Mutex::new(Sessions {
+            map: HashMap::new(),
+            clock: 0,
+        }),
+        shutdown: sd_rx.clone(),
+        _alive: alive_tx,
+    });
+    let app = router(st.clone());
+    drop(st);
+    let permits = Arc::new(Semaphore::new(cfg.max_connections));
+    tracing::info!(addr = ?listener.local_addr().ok(), "pearl-serve listening");
+    tokio::pin!(shutdown);
+    loop {
+        let (stream, _peer) = tokio::select! {
+            _ = &mut shutdown => break,
+            acc = listener.accept() => match acc {
+                Ok(x) => x,
+                Err(e) => {
+                    // Out of file descriptors and the like: back off instead of spinning.
+                    tracing::warn!("accept failed: {e}");
+                    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+                    continue;
+                }
+            },
+        };
+        let Ok(permit) = permits.clone().try_acquire_owned() else {
+            tracing::warn!("connection limit {} reached, dropping a connection", cfg.max_connections);
+            continue;
+        };
+        stats.http_connections.fetch_add(1, Ordering::Relaxed);
+        let _ = stream.set_nodelay(true);
+        let svc = TowerToHyperService::new(app.clone());
+        let mut sd = sd_rx.clone();
+        let idle = cfg.idle_timeout;
+        let grace = cfg.shutdown_grace;
+        tokio::spawn(async move {
+            let _permit = permit;
+            let mut b = hyper::server::conn::http1::Builder::new();
+            b.timer(TokioTimer::new())
+                .header_read_timeout(idle)
+                .keep_alive(true);
+            let conn = b.serve_connection(TokioIo::new(stream), svc).with_upgrades();
+            tokio::pin!(conn);
+            tokio::select! {
+                _ = conn.as_mut() => {}
+                _ = stopped(&mut sd) => {
+                    conn.as_mut().graceful_shutdown();
+                    let _ = tokio::time::timeout(grace, conn).await;
+                }
+            }
+        });
+    }
+    let _ = sd_tx.send(true);
+    drop(app);
+    let _ = tokio::time::timeout(cfg.shutdown_grace, alive_rx.recv()).await;
+    Ok(())
+}
+
+/// A server running on a background task (handy for tests and for embedding).
+pub struct ServerHandle {
+    pub addr: SocketAddr,
+    stop: Option<oneshot::Sender<()>>,
+    join: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl ServerHandle {
+    /// Stops the server and waits for it to finish.
+    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        if let Some(s) = self.stop.take() {
+            let _ = s.send(());
+        }
+        (&mut self.join).await?
+    }
+}
+
+/// Starts [`serve_with_shutdown`] on a background task; stop it with
+/// [`ServerHandle::shutdown`] (dropping the handle also stops it).
+pub fn spawn(
+    runner: Arc<dyn PolicyRunner>,
+    cfg: ServerConfig,
+    listener: TcpListener,
+) -> anyhow::Result<ServerHandle> {
+    cfg.validate()?;
+    runner.metadata().validate()?;
+    let addr = listener.local_addr()?;
+    let (tx, rx) = oneshot::channel::<()>();
+    let join = tokio::spawn(serve_with_shutdown(runner, cfg, listener, async move {
+        let _ = rx.await;
+    }));
+    Ok(ServerHandle {
+        addr,
+        stop: Some(tx),
+        join,
+    })
+}

@@ -1,0 +1,116 @@
+"""`pearl-sim` command line: record-metaworld, eval-metaworld, eval-libero."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from pathlib import Path
+
+from .common import PearlSimError, parse_list
+
+DEFAULT_RECORD_TASKS = "reach-v3,push-v3,button-press-topdown-v3,drawer-open-v3,door-open-v3"
+DEFAULT_EVAL_SEED = 1000  # recording uses seed 0 by default: MT1 goal sets of different seeds are disjoint
+
+
+def _positive_int(s: str) -> int:
+    v = int(s)
+    if v <= 0:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {s}")
+    return v
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="pearl-sim", description=__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    r = sub.add_parser("record-metaworld", help="record scripted-expert demonstrations as a LeRobot v3.0 dataset")
+    r.add_argument("--tasks", default=DEFAULT_RECORD_TASKS, help="comma-separated Meta-World v3 task names")
+    r.add_argument("--episodes", type=_positive_int, default=20, help="successful episodes to keep per task")
+    r.add_argument("--seed", type=int, default=0, help="MT1 seed of the deterministic goal list")
+    r.add_argument("--image-size", type=_positive_int, default=64)
+    r.add_argument("--camera", default="corner", help="third-person camera (corner, corner2, corner3, corner4, topview)")
+    r.add_argument("--max-steps", type=_positive_int, default=500)
+    r.add_argument("--post-success-steps", type=int, default=10, help="steps recorded after the first success")
+    r.add_argument("--max-attempts-factor", type=float, default=2.0, help="give up on a task after factor x episodes attempts")
+    r.add_argument("--action-noise", type=float, default=0.0, help="Gaussian std added to expert actions (seeded)")
+    r.add_argument("--out", required=True, type=Path)
+    r.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+
+    e = sub.add_parser("eval-metaworld", help="evaluate a policy server on Meta-World v3")
+    e.add_argument("--host", default="127.0.0.1")
+    e.add_argument("--port", type=int, default=8000)
+    e.add_argument("--connect-timeout", type=float, default=60.0, help="seconds to wait for the server to come up")
+    e.add_argument("--tasks", default=DEFAULT_RECORD_TASKS)
+    e.add_argument("--episodes", type=_positive_int, default=10, help="episodes per task")
+    e.add_argument("--seed", type=int, default=DEFAULT_EVAL_SEED, help="MT1 seed (default disjoint from recording's 0)")
+    e.add_argument("--image-size", type=_positive_int, default=64)
+    e.add_argument("--camera", default="corner")
+    e.add_argument("--replan-steps", type=int, default=0, help="actions executed per chunk (0 = the whole chunk)")
+    e.add_argument("--max-steps", type=_positive_int, default=500)
+    e.add_argument("--out", required=True, type=Path)
+    e.add_argument("--video-dir", type=Path, default=None)
+
+    lb = sub.add_parser("eval-libero", help="evaluate a policy server on LIBERO with OpenVLA-OFT's protocol")
+    lb.add_argument("--host", default="127.0.0.1")
+    lb.add_argument("--port", type=int, default=8000)
+    lb.add_argument("--connect-timeout", type=float, default=60.0, help="seconds to wait for the server to come up")
+    lb.add_argument("--suite", default="libero_object", choices=["libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90"])
+    lb.add_argument("--tasks", default=None, help="comma-separated task ids (default: all tasks of the suite)")
+    lb.add_argument("--trials", type=_positive_int, default=50, help="trials per task (initial states 0..N-1)")
+    lb.add_argument("--resize", type=int, default=0, help="image size sent to the server (0 = from server metadata, else 224)")
+    lb.add_argument("--replan-steps", type=int, default=0, help="actions executed per chunk (0 = the whole chunk)")
+    lb.add_argument("--env-seed", type=int, default=0, help="env.seed() as OFT (0)")
+    lb.add_argument("--max-steps", type=_positive_int, default=None, help="override the suite's step budget (smoke tests only; not OFT)")
+    lb.add_argument("--full-render", action="store_true", help="keep MuJoCo anti-aliasing and reflections (slower, ~4x)")
+    lb.add_argument("--out", required=True, type=Path)
+    lb.add_argument("--video-dir", type=Path, default=None)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    args = build_parser().parse_args(argv)
+    try:
+        if args.cmd == "record-metaworld":
+            from .record_metaworld import record
+
+            rep = record(parse_list(args.tasks), args.episodes, args.seed, args.image_size, args.out,
+                         camera=args.camera, max_steps=args.max_steps, post_success_steps=args.post_success_steps,
+                         max_attempts_factor=args.max_attempts_factor, action_noise=args.action_noise,
+                         overwrite=args.overwrite)
+            print(json.dumps({k: v for k, v in rep.items() if k != "tasks"}, indent=1))
+            for t, r in rep["tasks"].items():
+                print(f"{t}: kept {r['kept']}/{r['attempts']} attempts, mean length {r['mean_length']}, "
+                      f"{r['steps_per_s']:.1f} steps/s")
+        elif args.cmd == "eval-metaworld":
+            from .eval_metaworld import evaluate
+
+            os.environ["PEARL_CONNECT_TIMEOUT"] = str(args.connect_timeout)
+
+            res = evaluate(args.host, args.port, parse_list(args.tasks), args.episodes, args.seed, args.image_size,
+                           args.replan_steps, args.out, video_dir=args.video_dir, camera=args.camera,
+                           max_steps=args.max_steps)
+            print(json.dumps(res["summary"], indent=1))
+        elif args.cmd == "eval-libero":
+            from .eval_libero import evaluate
+
+            os.environ["PEARL_CONNECT_TIMEOUT"] = str(args.connect_timeout)
+
+            task_ids = [int(x) for x in parse_list(args.tasks)] if args.tasks else None
+            res = evaluate(args.host, args.port, args.suite, task_ids, args.trials, args.out, resize=args.resize,
+                           replan_steps=args.replan_steps, env_seed=args.env_seed, fast_render=not args.full_render,
+                           video_dir=args.video_dir, max_steps=args.max_steps)
+            print(json.dumps(res["summary"], indent=1))
+    except PearlSimError as e:
+        print(f"pearl-sim: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("pearl-sim: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,137 @@
+"""`pearl-sim eval-metaworld`: closed-loop Meta-World v3 evaluation of a Pearl policy server.
+
+The server is reached with the unmodified `openpi-client` package. Observations are built by
+the same `MetaWorldSim` as the recorder (same cameras, orientation, resolution, proprio).
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .common import (
+    PearlSimError,
+    Progress,
+    close_policy,
+    connect_policy,
+    infer,
+    save_video,
+    success_summary,
+    write_json,
+)
+from .metaworld_env import DEFAULT_CAMERA, MAX_EPISODE_STEPS, MetaWorldSim, instruction_for
+
+
+def metaworld_request(frame, prompt: str, reset: bool) -> dict[str, Any]:
+    req: dict[str, Any] = {
+        "observation/image": frame.image,
+        "observation/wrist_image": frame.wrist_image,
+        "observation/state": frame.state.astype(np.float32),
+        "prompt": prompt,
+    }
+    if reset:
+        req["reset"] = True
+    return req
+
+
+def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, replan_steps: int, max_steps: int,
+                       record_video: bool = False) -> dict[str, Any]:
+    sim.reset(episode)
+    success, steps, queries, infer_ms = False, 0, 0, []
+    frames: list[np.ndarray] = []
+    while steps < max_steps and not success:
+        frame = sim.observe()
+        if record_video and not frames:
+            frames.append(np.concatenate([frame.image, frame.wrist_image], axis=1))
+        t = time.perf_counter()
+        chunk = infer(policy, metaworld_request(frame, prompt, reset=(queries == 0)), 4)
+        infer_ms.append((time.perf_counter() - t) * 1000.0)
+        queries += 1
+        n = len(chunk) if replan_steps <= 0 else min(replan_steps, len(chunk))
+        for a in chunk[:n]:
+            _, ok, truncated = sim.step(a)
+            steps += 1
+            if record_video:
+                f = sim.observe()
+                frames.append(np.concatenate([f.image, f.wrist_image], axis=1))
+            if ok:
+                success = True
+                break
+            if truncated or steps >= max_steps:
+                break
+    return {"episode": episode, "success": success, "steps": steps, "queries": queries,
+            "mean_infer_ms": float(np.mean(infer_ms)) if infer_ms else None, "frames": frames}
+
+
+def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, image_size: int, replan_steps: int,
+             out: Path, video_dir: Path | None = None, camera: str = DEFAULT_CAMERA,
+             max_steps: int = MAX_EPISODE_STEPS) -> dict[str, Any]:
+    if not tasks:
+        raise PearlSimError("no tasks given")
+    if max_steps <= 0 or max_steps > MAX_EPISODE_STEPS:
+        raise PearlSimError(f"--max-steps must be in [1, {MAX_EPISODE_STEPS}]")
+    prompts = {t: instruction_for(t) for t in tasks}
+    policy = connect_policy(host, port)
+    try:
+        metadata = policy.get_server_metadata()
+        results: dict[str, Any] = {
+            "benchmark": "metaworld-v3",
+            "server": {"host": host, "port": port, "metadata": _plain(metadata)},
+            "config": {"tasks": tasks, "episodes": episodes, "seed": seed, "image_size": image_size, "camera": camera,
+                       "replan_steps": replan_steps, "max_steps": max_steps},
+            "tasks": {},
+        }
+        total_s, total_n = 0, 0
+        t0 = time.time()
+        for task in tasks:
+            sim = MetaWorldSim(task, seed, image_size=image_size, camera=camera)
+            eps = []
+            bar = Progress(episodes, desc=f"eval {task}")
+            try:
+                for e in range(episodes):
+                    r = run_policy_episode(sim, policy, prompts[task], e, replan_steps, max_steps,
+                                           record_video=video_dir is not None)
+                    frames = r.pop("frames")
+                    if video_dir is not None:
+                        p = save_video(frames, Path(video_dir) / f"{task}_ep{e:03d}_{'ok' if r['success'] else 'fail'}",
+                                       fps=sim.fps // 4)
+                        r["video"] = str(p) if p else None
+                    eps.append(r)
+                    bar.update(1, ok=sum(x["success"] for x in eps))
+            finally:
+                bar.close()
+                sim.close()
+            s = sum(x["success"] for x in eps)
+            results["tasks"][task] = {"instruction": prompts[task], **success_summary(s, len(eps)), "episodes": eps}
+            total_s += s
+            total_n += len(eps)
+            write_json(results, out)  # partial results survive a crash
+        rates = [v["success_rate"] for v in results["tasks"].values()]
+        results["summary"] = {
+            "mean_task_success": float(np.mean(rates)) if rates else None,
+            "overall": success_summary(total_s, total_n),
+            "per_task": {t: v["success_rate"] for t, v in results["tasks"].items()},
+            "seconds": time.time() - t0,
+        }
+        write_json(results, out)
+        return results
+    finally:
+        close_policy(policy)
+
+
+def _plain(x: Any) -> Any:
+    """Make server metadata JSON-serialisable (numpy arrays, bytes)."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, np.ndarray):
+        return x.tolist()
+    if isinstance(x, np.generic):
+        return x.item()
+    if isinstance(x, bytes):
+        return x.decode("utf-8", "replace")
+    return x

@@ -1,0 +1,125 @@
+"""Evaluation drivers against an in-process fake openpi server (no Rust server needed)."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+from conftest import requires_libero, requires_metaworld
+from fake_policy_server import FakePolicyServer
+from pearl_sim.common import PearlSimError
+
+
+@requires_metaworld
+def test_eval_metaworld_protocol(tmp_path):
+    from pearl_sim.eval_metaworld import evaluate
+    from pearl_sim.metaworld_env import MetaWorldSim
+
+    with FakePolicyServer(action_dim=4, horizon=8) as srv:
+        res = evaluate("127.0.0.1", srv.port, ["reach-v3"], 2, 1000, 32, 4, tmp_path / "r.json", max_steps=12)
+    reqs = srv.requests
+    assert len(reqs) == 2 * 3  # 12 steps / 4 executed actions per chunk, 2 episodes
+    assert [bool(r.get("reset", False)) for r in reqs] == [True, False, False, True, False, False]
+    for r in reqs:
+        assert r["observation/image"].shape == (32, 32, 3) and r["observation/image"].dtype == np.uint8
+        assert r["observation/wrist_image"].shape == (32, 32, 3)
+        assert r["observation/state"].shape == (4,) and r["observation/state"].dtype == np.float32
+        assert r["prompt"] == "reach the red target"
+    # zero actions: the hand does not move between queries (state is the real proprio)
+    np.testing.assert_allclose(reqs[0]["observation/state"][:3], reqs[1]["observation/state"][:3], atol=2e-3)
+    # the evaluator sees exactly what the recorder would record for the same episode
+    sim = MetaWorldSim("reach-v3", 1000, image_size=32)
+    sim.reset(0)
+    f = sim.observe()
+    sim.close()
+    assert np.array_equal(f.image, reqs[0]["observation/image"]) and np.array_equal(f.state, reqs[0]["observation/state"])
+    out = json.loads((tmp_path / "r.json").read_text())
+    t = out["tasks"]["reach-v3"]
+    assert t["trials"] == 2 and t["successes"] == 0 and t["wilson95"][0] == 0.0
+    assert out["summary"]["overall"]["trials"] == 2
+    assert out["server"]["metadata"]["action_dim"] == 4
+    assert res["tasks"]["reach-v3"]["episodes"][0]["steps"] == 12
+
+
+@requires_metaworld
+def test_eval_metaworld_bad_reply_is_a_clear_error(tmp_path):
+    from pearl_sim.eval_metaworld import evaluate
+
+    with FakePolicyServer(action_dim=4, policy=lambda obs: np.zeros((8, 2))) as srv:
+        with pytest.raises(PearlSimError, match="shape"):
+            evaluate("127.0.0.1", srv.port, ["reach-v3"], 1, 1000, 32, 0, tmp_path / "r.json", max_steps=8)
+
+
+@requires_metaworld
+def test_replaying_a_recording_through_the_evaluator_succeeds(tmp_path):
+    """End to end: record an expert episode, serve its actions back chunk by chunk, and the
+    evaluator (same seed, same episode) reproduces the success. Checks determinism of the task
+    path, chunk execution and success detection together."""
+    from pearl_sim.eval_metaworld import evaluate
+    from pearl_sim.lerobot_writer import read_lerobot_dataset
+    from pearl_sim.record_metaworld import record
+
+    record(["push-v3"], 1, 0, 32, tmp_path / "ds")
+    ds = read_lerobot_dataset(tmp_path / "ds")
+    actions = np.stack(ds["data"].column("action").to_numpy(zero_copy_only=False))
+    cursor = {"t": 0}
+
+    def replay(obs):
+        if obs.get("reset"):
+            cursor["t"] = 0
+        t = cursor["t"]
+        chunk = actions[t:t + 8]
+        if len(chunk) < 8:
+            chunk = np.concatenate([chunk, np.zeros((8 - len(chunk), 4), np.float32)])
+        cursor["t"] += 8
+        return chunk
+
+    with FakePolicyServer(action_dim=4, horizon=8, policy=replay) as srv:
+        res = evaluate("127.0.0.1", srv.port, ["push-v3"], 1, 0, 32, 0, tmp_path / "r.json")
+    ep = res["tasks"]["push-v3"]["episodes"][0]
+    assert ep["success"] is True
+    assert ep["steps"] <= len(actions) - 10 + 1  # success at the same step as in the recording
+
+
+@requires_metaworld
+def test_eval_metaworld_server_error_is_fatal(tmp_path):
+    from pearl_sim.eval_metaworld import evaluate
+
+    def broken(obs):
+        raise ValueError("model exploded")
+
+    with FakePolicyServer(action_dim=4, policy=broken) as srv:
+        with pytest.raises(PearlSimError, match="(?s)policy server error.*model exploded"):
+            evaluate("127.0.0.1", srv.port, ["reach-v3"], 1, 1000, 32, 0, tmp_path / "r.json", max_steps=8)
+
+
+def test_unreachable_server_is_a_clear_error():
+    from pearl_sim.common import connect_policy
+
+    with pytest.raises(PearlSimError, match="cannot reach"):
+        connect_policy("127.0.0.1", 9, timeout_s=1.0)
+
+
+@requires_libero
+@pytest.mark.skipif(not os.environ.get("PEARL_SLOW_TESTS"), reason="LIBERO smoke test is slow; set PEARL_SLOW_TESTS=1")
+def test_eval_libero_protocol(tmp_path):
+    from pearl_sim.eval_libero import NUM_STEPS_WAIT, evaluate
+
+    def policy(obs):  # hold still and close the gripper (policy convention: 0 = close, 1 = open)
+        return np.zeros((8, 7), np.float32)
+
+    with FakePolicyServer(action_dim=7, horizon=8, metadata={"image_size": 96}, policy=policy) as srv:
+        res = evaluate("127.0.0.1", srv.port, "libero_object", [0], 1, tmp_path / "l.json", max_steps=16)
+    reqs = srv.requests
+    assert len(reqs) == 2
+    assert reqs[0]["reset"] is True and "reset" not in reqs[1]
+    assert reqs[0]["observation/image"].shape == (96, 96, 3)  # size from server metadata
+    assert reqs[0]["observation/state"].shape == (8,)
+    assert reqs[0]["prompt"] == "pick up the alphabet soup and place it in the basket"
+    # the wait steps open the gripper; the policy's 0 must become the env's +1 (close)
+    g0, g1 = np.abs(reqs[0]["observation/state"][6:8]), np.abs(reqs[1]["observation/state"][6:8])
+    assert np.all(g0 > 0.03) and np.all(g1 < g0 - 0.005), (g0, g1)
+    tr = res["tasks"]["0"]["trials"][0]
+    assert tr["steps"] == 16 and tr["error"] is None and tr["success"] is False
+    assert res["config"]["num_steps_wait"] == NUM_STEPS_WAIT and res["config"]["max_steps_is_oft"] is False
