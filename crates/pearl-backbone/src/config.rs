@@ -593,6 +593,9 @@ mod tests {
             6_738_415_616 + 2 * 64 * 4096
         );
         assert!(c.frozen_used < c.frozen_checkpoint);
+        // The Hub lists openvla-7b at 7.54B parameters (checkpoint backbone + lm_head).
+        let total = (c.frozen_checkpoint + LlamaConfig::paper().lm_head_params()) as f64;
+        assert!((total - 7.54e9).abs() / 7.54e9 < 1e-3, "{total}");
     }
 
     #[test]

@@ -7,8 +7,8 @@ pub mod augment;
 pub mod dataset;
 pub mod dataset_stats;
 pub mod inspect;
-pub mod meta;
 pub mod loader;
+pub mod meta;
 pub mod parquet_io;
 pub mod sample;
 pub mod stats;
@@ -18,12 +18,12 @@ pub mod writer;
 
 pub use dataset::LeRobotDataset;
 pub use dataset_stats::{compute_dataset_stats, QuantileMode};
-pub use meta::{EpisodeMeta, FeatureInfo, Info};
-pub use stats::{default_action_mask, BoundsQ99, FeatureStats, RunningStats};
-pub use writer::{DatasetWriter, Frame, FrameValue, WriterConfig};
 pub use loader::{split_episodes, Batch, BatchTensors, InfiniteSampler, Loader, LoaderConfig};
+pub use meta::{EpisodeMeta, FeatureInfo, Info};
 pub use sample::{sample_indices, ImageMode, Sample, SampleBuilder, SampleSpec};
+pub use stats::{default_action_mask, BoundsQ99, FeatureStats, RunningStats};
 pub use tokenize::PromptTokenizer;
+pub use writer::{DatasetWriter, Frame, FrameValue, WriterConfig};
 
 use anyhow::Result;
 
@@ -75,7 +75,11 @@ pub fn oft_statistics_json(
     let a = &st[action_key];
     let mask = mask.unwrap_or_else(|| default_action_mask(a.dim()));
     if mask.len() != a.dim() {
-        anyhow::bail!("action mask has {} entries, `{action_key}` has {} dims", mask.len(), a.dim());
+        anyhow::bail!(
+            "action mask has {} entries, `{action_key}` has {} dims",
+            mask.len(),
+            a.dim()
+        );
     }
     Ok(stats::oft_dataset_statistics(
         name,

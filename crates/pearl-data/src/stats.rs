@@ -244,7 +244,7 @@ impl RunningStats {
 
     /// Add `x` laid out as `[rows, dim]`.
     pub fn push_rows(&mut self, x: &[f32]) -> Result<()> {
-        if self.dim == 0 || x.len() % self.dim != 0 {
+        if self.dim == 0 || !x.len().is_multiple_of(self.dim) {
             bail!(
                 "stats: {} values is not a multiple of {}",
                 x.len(),
@@ -489,7 +489,7 @@ pub const LEROBOT_QUANTILE_BINS: usize = 5000;
 /// mean (`_compute_basic_stats`). `rows` is `[n, dim]`; `count` is what lerobot records as the
 /// sample count (frames; for images also frames although every pixel is a row).
 pub fn lerobot_episode_stats(rows: &[f32], dim: usize, count: u64) -> Result<FeatureStats> {
-    if dim == 0 || rows.len() % dim != 0 || rows.is_empty() {
+    if dim == 0 || !rows.len().is_multiple_of(dim) || rows.is_empty() {
         bail!(
             "stats: {} values is not a non-empty multiple of {dim}",
             rows.len()
@@ -649,7 +649,7 @@ impl BoundsQ99 {
     /// Normalise rows of `dim` values in place (training direction, clipped).
     pub fn normalize(&self, x: &mut [f32]) -> Result<()> {
         let d = self.dim();
-        if d == 0 || x.len() % d != 0 {
+        if d == 0 || !x.len().is_multiple_of(d) {
             bail!(
                 "BOUNDS_Q99: {} values is not a multiple of dim {d}",
                 x.len()
@@ -669,7 +669,7 @@ impl BoundsQ99 {
     /// Inverse (inference direction, OFT: `0.5 (a + 1) (q99 - q01 + 1e-8) + q01`, no clipping).
     pub fn unnormalize(&self, x: &mut [f32]) -> Result<()> {
         let d = self.dim();
-        if d == 0 || x.len() % d != 0 {
+        if d == 0 || !x.len().is_multiple_of(d) {
             bail!(
                 "BOUNDS_Q99: {} values is not a multiple of dim {d}",
                 x.len()

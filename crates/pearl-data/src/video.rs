@@ -115,7 +115,7 @@ pub fn encode_frames(
     enc: &VideoEncoder,
 ) -> Result<()> {
     let frame = width * height * 3;
-    if frame == 0 || frames.len() % frame != 0 {
+    if frame == 0 || !frames.len().is_multiple_of(frame) {
         bail!(
             "encode {}: {} bytes is not a whole number of {width}x{height} RGB frames",
             path.display(),

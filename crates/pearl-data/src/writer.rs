@@ -73,6 +73,10 @@ struct EpisodeRecord {
     video_offset: usize,
 }
 
+/// A buffered data row: frame, frame_index, episode, index, task_index.
+type Row = (Frame, usize, usize, usize, usize);
+type RowField = fn(&Row) -> i64;
+
 /// Streams episodes to disk (see the module docs).
 pub struct DatasetWriter {
     root: PathBuf,
@@ -83,7 +87,7 @@ pub struct DatasetWriter {
     /// Frames of the episode being recorded.
     current: Vec<Frame>,
     /// Rows of the data file being filled.
-    file_rows: Vec<(Frame, usize, usize, usize, usize)>, // frame, frame_index, ep, index, task
+    file_rows: Vec<Row>,
     file_videos: BTreeMap<String, Vec<u8>>,
     file_counter: usize,
     episodes_in_file: usize,
@@ -404,7 +408,7 @@ impl DatasetWriter {
             "timestamp".into(),
             serde_json::json!({"dtype": "float32", "_type": "Value"}),
         );
-        let ints: [(&str, fn(&(Frame, usize, usize, usize, usize)) -> i64); 4] = [
+        let ints: [(&str, RowField); 4] = [
             ("frame_index", |r| r.1 as i64),
             ("episode_index", |r| r.2 as i64),
             ("index", |r| r.3 as i64),

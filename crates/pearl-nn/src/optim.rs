@@ -122,10 +122,12 @@ struct StepConsts {
     /// `1 / sqrt(1 - beta2^t)`
     inv_bc2_sqrt: f32,
     eps: f32,
+    /// Gradient multiplier (clipping coefficient folded into the update).
+    grad_scale: f32,
 }
 
 impl StepConsts {
-    fn new(lr: f64, wd: f64, cfg: &AdamWConfig, t: u64) -> Self {
+    fn new(lr: f64, wd: f64, cfg: &AdamWConfig, t: u64, grad_scale: f64) -> Self {
         let t = t.min(i32::MAX as u64) as i32;
         let bc1 = 1.0 - cfg.beta1.powi(t);
         let bc2 = 1.0 - cfg.beta2.powi(t);
@@ -138,6 +140,7 @@ impl StepConsts {
             step_size: (lr / bc1) as f32,
             inv_bc2_sqrt: (1.0 / bc2.sqrt()) as f32,
             eps: cfg.eps as f32,
+            grad_scale: grad_scale as f32,
         }
     }
 }
@@ -146,6 +149,7 @@ impl StepConsts {
 #[inline]
 fn adamw_kernel(p: &mut [f32], g: &[f32], m: &mut [f32], v: &mut [f32], c: StepConsts) {
     for (((p, &g), m), v) in p.iter_mut().zip(g).zip(m.iter_mut()).zip(v.iter_mut()) {
+        let g = g * c.grad_scale;
         let mi = c.beta1 * *m + c.one_minus_beta1 * g;
         let vi = c.beta2 * *v + c.one_minus_beta2 * (g * g);
         *m = mi;
@@ -362,6 +366,12 @@ impl AdamW {
 
     /// One optimizer step with the gradients in `grads`.
     pub fn step(&mut self, grads: &GradStore) -> Result<()> {
+        self.step_scaled(grads, 1.0)
+    }
+
+    /// One optimizer step with every gradient multiplied by `grad_scale` on the fly (no scaled
+    /// copy is made): pair it with [`grad_norm`] and [`clip_coef`] to clip without allocating.
+    pub fn step_scaled(&mut self, grads: &GradStore, grad_scale: f64) -> Result<()> {
         self.steps += 1;
         let cfg = self.cfg.clone();
         for g in &mut self.groups {
@@ -372,7 +382,7 @@ impl AdamW {
                     continue;
                 };
                 p.step += 1;
-                let c = StepConsts::new(lr, wd, &cfg, p.step);
+                let c = StepConsts::new(lr, wd, &cfg, p.step, grad_scale);
                 if self.fused && fused_eligible(&p.var, grad) {
                     Self::ensure_host(p)?;
                     let grad = grad.contiguous()?;
@@ -389,7 +399,7 @@ impl AdamW {
                     })?;
                 } else {
                     Self::ensure_device(p)?;
-                    Self::tensor_step(p, grad, lr, wd, &cfg)?;
+                    Self::tensor_step(p, grad, lr, wd, grad_scale, &cfg)?;
                 }
             }
         }
@@ -397,14 +407,24 @@ impl AdamW {
     }
 
     /// Reference path with candle tensor ops (any device / dtype; moments in f32).
-    fn tensor_step(p: &mut ParamState, grad: &Tensor, lr: f64, wd: f64, cfg: &AdamWConfig) -> Result<()> {
+    fn tensor_step(
+        p: &mut ParamState,
+        grad: &Tensor,
+        lr: f64,
+        wd: f64,
+        grad_scale: f64,
+        cfg: &AdamWConfig,
+    ) -> Result<()> {
         let Moments::Device { m, v } = &mut p.moments else {
             candle_core::bail!("AdamW internal: moments of `{}` not on device", p.name);
         };
         let t = p.step.min(i32::MAX as u64) as i32;
         let bc1 = 1.0 - cfg.beta1.powi(t);
         let bc2 = 1.0 - cfg.beta2.powi(t);
-        let g = grad.to_dtype(DType::F32)?;
+        let mut g = grad.to_dtype(DType::F32)?;
+        if grad_scale != 1.0 {
+            g = (g * grad_scale)?;
+        }
         let next_m = ((&*m * cfg.beta1)? + (&g * (1.0 - cfg.beta1))?)?;
         let next_v = ((&*v * cfg.beta2)? + (g.sqr()? * (1.0 - cfg.beta2))?)?;
         let denom = ((next_v.sqrt()? / bc2.sqrt())? + cfg.eps)?;
@@ -631,15 +651,23 @@ pub fn grad_norm(grads: &GradStore, vars: &[Var]) -> Result<f64> {
     Ok(total.sqrt())
 }
 
+/// Clipping coefficient of `torch.nn.utils.clip_grad_norm_`: `max_norm / (norm + 1e-6)` when
+/// that is below 1, else 1 (also 1 for a non-finite norm, which is left to the caller).
+pub fn clip_coef(norm: f64, max_norm: f64) -> f64 {
+    let c = max_norm / (norm + 1e-6);
+    if norm.is_finite() && c < 1.0 {
+        c
+    } else {
+        1.0
+    }
+}
+
 /// `torch.nn.utils.clip_grad_norm_`: the global L2 norm over all gradients of `vars`; if
 /// `max_norm / (norm + 1e-6) < 1` every gradient is multiplied by that coefficient. Returns the
 /// norm before clipping (non-finite norms are returned and nothing is scaled).
 pub fn clip_grad_norm(grads: &mut GradStore, vars: &[Var], max_norm: f64) -> Result<f64> {
     let norm = grad_norm(grads, vars)?;
-    if !norm.is_finite() {
-        return Ok(norm);
-    }
-    let coef = max_norm / (norm + 1e-6);
+    let coef = clip_coef(norm, max_norm);
     if coef < 1.0 {
         for v in vars {
             if let Some(g) = grads.remove(v.as_tensor()) {
@@ -822,6 +850,39 @@ mod tests {
         let e = opt3.load_state(&bad).unwrap_err().to_string();
         assert!(e.contains("state.w.exp_avg"), "{e}");
         assert_eq!(opt3.step_count(), 5, "failed load must not change state");
+        Ok(())
+    }
+
+    #[test]
+    fn step_scaled_equals_clipping_then_stepping() -> Result<()> {
+        let dev = Device::Cpu;
+        let mut rng = Rng::new(5);
+        let w0 = rng.randn(50, DType::F32, &dev)?;
+        let g = (rng.randn(50, DType::F32, &dev)? * 3.0)?;
+        let mut outs = vec![];
+        for (fused, folded) in [(true, true), (true, false), (false, true)] {
+            let w = Var::from_tensor(&w0)?;
+            let mut opt = AdamW::new(vec![("w".into(), w.clone())], AdamWConfig::default())?;
+            opt.set_fused(fused);
+            for _ in 0..2 {
+                let mut grads = grads_for(&[(&w, &g)])?;
+                if folded {
+                    let n = grad_norm(&grads, &[w.clone()])?;
+                    opt.step_scaled(&grads, clip_coef(n, 1.0))?;
+                } else {
+                    clip_grad_norm(&mut grads, &[w.clone()], 1.0)?;
+                    opt.step(&grads)?;
+                }
+            }
+            outs.push(vec_of(&w));
+        }
+        for o in &outs[1..] {
+            for (a, b) in o.iter().zip(&outs[0]) {
+                assert!((a - b).abs() < 1e-6, "{a} vs {b}");
+            }
+        }
+        assert_eq!(clip_coef(0.5, 1.0), 1.0);
+        assert_eq!(clip_coef(f64::NAN, 1.0), 1.0);
         Ok(())
     }
 

@@ -17,6 +17,7 @@
 pub mod advantage;
 pub mod branching;
 pub mod config;
+pub mod learned;
 pub mod npy;
 pub mod robometer;
 

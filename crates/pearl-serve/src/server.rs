@@ -251,7 +251,9 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) {
                 // Oversized frames/messages and protocol violations land here.
                 let text = format!("websocket error: {e}");
                 let too_big = text.contains("too long") || text.contains("too big");
-                st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+                if too_big {
+                    st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+                }
                 let msg = if too_big {
                     format!(
                         "request too large: messages are limited to {} bytes ({e})",

@@ -8,4 +8,4 @@ pub mod metrics;
 pub mod plot;
 pub mod progress;
 
-pub use pearl_nn::optim::{clip_grad_norm, grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup};
+pub use pearl_nn::optim::{clip_coef, clip_grad_norm, grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup};

@@ -274,3 +274,35 @@ impl LatentCodec for SmallVae {
         1 << (self.cfg.widths.len() - 1)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use pearl_nn::store::ParamStore;
+
+    /// The SDXL codec path runs end to end (randomly initialised weights, 16 px so it is quick)
+    /// and applies UWM's latent normalisation `(z * 0.13025 - shift) / scale`.
+    #[test]
+    fn sdxl_codec_shapes_and_latent_normalisation() -> anyhow::Result<()> {
+        let dev = Device::Cpu;
+        let store = ParamStore::all_frozen(0);
+        let vb = store.vb(DType::F32, &dev);
+        let vae = SdxlVae::new(0.13025, 0.0, 3.0, vb.clone())?;
+        let img = Rng::new(1).rand((1, 3, 16, 16), 0.0, 1.0, DType::F32, &dev)?;
+        let lat = vae.encode(&img)?;
+        assert_eq!(lat.dims(), &[1, 4, 2, 2]);
+        // Same encoder weights, raw posterior mean: latent = mean * 0.13025 / 3.
+        let m = vae.encoder.moments(&((&img * 2.0)? - 1.0)?)?.narrow(1, 0, 4)?;
+        let d = (lat - (m * (0.13025 / 3.0))?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d < 1e-6, "{d}");
+        let a = vae.encode_sample(&img, &mut Rng::new(3))?;
+        let b = vae.encode_sample(&img, &mut Rng::new(3))?;
+        assert_eq!((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0, "seeded sampling");
+        let out = vae.decode(&Tensor::zeros((1, 4, 2, 2), DType::F32, &dev)?)?;
+        assert_eq!(out.dims(), &[1, 3, 16, 16]);
+        assert!(out.min_all()?.to_scalar::<f32>()? >= 0.0 && out.max_all()?.to_scalar::<f32>()? <= 1.0);
+        assert_eq!(store.frozen().iter().filter(|(k, _)| k == "scale").count(), 1);
+        Ok(())
+    }
+}
