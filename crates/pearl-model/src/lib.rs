@@ -5,6 +5,7 @@
 
 pub mod action_head;
 pub mod blocks;
+pub mod checkpoint;
 pub mod meta_query;
 pub mod proprio;
 pub mod refine;

@@ -3,7 +3,7 @@
 //! rank forward sequences above reversed ones, and respond to the instruction.
 
 use candle_core::{DType, Device};
-use candle_nn::{AdamW, ParamsAdamW};
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 use pearl_rl::learned::recipe::{sample_batch, sample_sequence, Episode, RecipeConfig, SampleKind};

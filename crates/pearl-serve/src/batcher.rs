@@ -79,7 +79,13 @@ impl Stats {
         let l = |a: &AtomicU64| a.load(Ordering::Relaxed);
         let batches = l(&self.batches);
         let items = l(&self.batched_items);
-        let div = |x: f64| if batches == 0 { 0.0 } else { x / batches as f64 };
+        let div = |x: f64| {
+            if batches == 0 {
+                0.0
+            } else {
+                x / batches as f64
+            }
+        };
         StatsSnapshot {
             requests: l(&self.requests),
             batches,
@@ -239,7 +245,10 @@ fn run_items(
         Ok(out) => out.into_iter().map(Ok).collect(),
         Err(e) if inputs.len() == 1 => vec![Err(e)],
         Err(e) => {
-            tracing::warn!("infer_batch failed for {} requests ({e}); retrying one by one", inputs.len());
+            tracing::warn!(
+                "infer_batch failed for {} requests ({e}); retrying one by one",
+                inputs.len()
+            );
             inputs
                 .iter()
                 .map(|x| {
@@ -259,8 +268,8 @@ fn check_output(out: &[Vec<Vec<f32>>], n: usize, meta: &ServerMetadata) -> Resul
         ));
     }
     for (i, chunk) in out.iter().enumerate() {
-        let ok = chunk.len() == meta.action_horizon
-            && chunk.iter().all(|a| a.len() == meta.action_dim);
+        let ok =
+            chunk.len() == meta.action_horizon && chunk.iter().all(|a| a.len() == meta.action_dim);
         if !ok {
             return Err(format!(
                 "infer_batch chunk {i} is not {} x {}",

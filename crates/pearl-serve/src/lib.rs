@@ -72,7 +72,10 @@ impl Default for ServerConfig {
 impl ServerConfig {
     /// Rejects unusable settings.
     pub fn validate(&self) -> anyhow::Result<()> {
-        anyhow::ensure!(self.max_request_bytes >= 1024, "max_request_bytes must be >= 1024");
+        anyhow::ensure!(
+            self.max_request_bytes >= 1024,
+            "max_request_bytes must be >= 1024"
+        );
         anyhow::ensure!(
             self.max_request_bytes <= u32::MAX as usize,
             "max_request_bytes must fit in 32 bits"

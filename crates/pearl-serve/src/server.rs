@@ -124,7 +124,12 @@ fn metadata_frame(meta: &ServerMetadata, cfg: &ServerConfig) -> Vec<u8> {
 
 /// Encodes one openpi reply: `actions` (H x A `<f4` ndarray), `policy_timing`,
 /// `server_timing`.
-fn encode_reply(out: &JobOutput, action_dim: usize, server_ms: f64, prev_total_ms: Option<f64>) -> Vec<u8> {
+fn encode_reply(
+    out: &JobOutput,
+    action_dim: usize,
+    server_ms: f64,
+    prev_total_ms: Option<f64>,
+) -> Vec<u8> {
     let h = out.actions.len();
     let mut data = Vec::with_capacity(h * action_dim * 4);
     for row in &out.actions {
@@ -198,7 +203,12 @@ async fn ws_request(
     let input = obs::to_input(req, hist);
     let out = st.batcher.submit(input).await?;
     let server_ms = t0.elapsed().as_secs_f64() * 1000.0;
-    Ok(encode_reply(&out, st.meta.action_dim, server_ms, prev_total_ms))
+    Ok(encode_reply(
+        &out,
+        st.meta.action_dim,
+        server_ms,
+        prev_total_ms,
+    ))
 }
 
 /// Resolves once shutdown is signalled (or the signal is gone).
@@ -263,7 +273,11 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) {
                     text
                 };
                 let _ = socket.send(Message::Text(msg.into())).await;
-                let code = if too_big { CLOSE_TOO_BIG } else { CLOSE_INTERNAL };
+                let code = if too_big {
+                    CLOSE_TOO_BIG
+                } else {
+                    CLOSE_INTERNAL
+                };
                 close(socket, code, "error, message included in previous frame").await;
                 return;
             }
@@ -289,7 +303,11 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) {
                 if matches!(e, ServeError::Bad(_)) {
                     st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
                 }
-                if socket.send(Message::Text(e.to_string().into())).await.is_err() {
+                if socket
+                    .send(Message::Text(e.to_string().into()))
+                    .await
+                    .is_err()
+                {
                     return;
                 }
                 if st.cfg.ws_close_on_error {
@@ -338,8 +356,7 @@ fn serve_error(st: &AppState, e: &ServeError) -> Response {
     if matches!(e, ServeError::Bad(_) | ServeError::TooLarge(_)) {
         st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
     }
-    let status =
-        StatusCode::from_u16(e.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
+    let status = StatusCode::from_u16(e.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
     json_error(status, &e.to_string())
 }
 
@@ -355,8 +372,11 @@ async fn read_body(st: &AppState, req: Request<Body>) -> Result<Bytes, ServeErro
             "body is limited to {max} bytes"
         )));
     }
-    match tokio::time::timeout(st.cfg.idle_timeout, axum::body::to_bytes(req.into_body(), max))
-        .await
+    match tokio::time::timeout(
+        st.cfg.idle_timeout,
+        axum::body::to_bytes(req.into_body(), max),
+    )
+    .await
     {
         Err(_) => Err(ServeError::Bad(BadRequest::new(
             "timed out reading the request body".to_string(),
@@ -439,9 +459,7 @@ fn router(st: Arc<AppState>) -> Router {
         .route("/healthz", get(|| async { "OK\n" }))
         .route(
             "/stats",
-            get(|State(st): State<Arc<AppState>>| async move {
-                axum::Json(st.stats.snapshot())
-            }),
+            get(|State(st): State<Arc<AppState>>| async move { axum::Json(st.stats.snapshot()) }),
         )
         .route(
             "/metadata",
@@ -517,7 +535,10 @@ where
             },
         };
         let Ok(permit) = permits.clone().try_acquire_owned() else {
-            tracing::warn!("connection limit {} reached, dropping a connection", cfg.max_connections);
+            tracing::warn!(
+                "connection limit {} reached, dropping a connection",
+                cfg.max_connections
+            );
             continue;
         };
         stats.http_connections.fetch_add(1, Ordering::Relaxed);
@@ -532,7 +553,9 @@ where
             b.timer(TokioTimer::new())
                 .header_read_timeout(idle)
                 .keep_alive(true);
-            let conn = b.serve_connection(TokioIo::new(stream), svc).with_upgrades();
+            let conn = b
+                .serve_connection(TokioIo::new(stream), svc)
+                .with_upgrades();
             tokio::pin!(conn);
             tokio::select! {
                 _ = conn.as_mut() => {}

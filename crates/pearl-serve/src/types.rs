@@ -93,7 +93,10 @@ pub struct ServerMetadata {
 impl ServerMetadata {
     /// Checks the numbers are usable (all positive, at least one camera).
     pub fn validate(&self) -> anyhow::Result<()> {
-        anyhow::ensure!(self.action_horizon > 0, "metadata: action_horizon must be > 0");
+        anyhow::ensure!(
+            self.action_horizon > 0,
+            "metadata: action_horizon must be > 0"
+        );
         anyhow::ensure!(self.action_dim > 0, "metadata: action_dim must be > 0");
         anyhow::ensure!(self.state_dim > 0, "metadata: state_dim must be > 0");
         anyhow::ensure!(self.history > 0, "metadata: history must be > 0");

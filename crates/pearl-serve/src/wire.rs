@@ -245,12 +245,20 @@ fn ndarray_from_msgpack(mut m: Vec<(Value, Value)>) -> Result<NdArray, BadReques
     let data = match take(&mut m, "data") {
         Some(Value::Bin(b)) => b,
         Some(Value::Str(s)) => s.into_bytes(),
-        _ => return Err(BadRequest::new("__ndarray__: `data` must be bytes".to_string())),
+        _ => {
+            return Err(BadRequest::new(
+                "__ndarray__: `data` must be bytes".to_string(),
+            ))
+        }
     };
     let dtype = match take(&mut m, "dtype") {
         Some(v) => match v.as_key() {
             Some(s) => s.to_string(),
-            None => return Err(BadRequest::new("__ndarray__: `dtype` must be a string".into())),
+            None => {
+                return Err(BadRequest::new(
+                    "__ndarray__: `dtype` must be a string".into(),
+                ))
+            }
         },
         None => return Err(BadRequest::new("__ndarray__: missing `dtype`".to_string())),
     };
@@ -259,8 +267,14 @@ fn ndarray_from_msgpack(mut m: Vec<(Value, Value)>) -> Result<NdArray, BadReques
             .iter()
             .map(usize_of)
             .collect::<Option<Vec<_>>>()
-            .ok_or_else(|| BadRequest::new("__ndarray__: `shape` must be non-negative ints".into()))?,
-        _ => return Err(BadRequest::new("__ndarray__: `shape` must be an array".to_string())),
+            .ok_or_else(|| {
+                BadRequest::new("__ndarray__: `shape` must be non-negative ints".into())
+            })?,
+        _ => {
+            return Err(BadRequest::new(
+                "__ndarray__: `shape` must be an array".to_string(),
+            ))
+        }
     };
     NdArray::new(&dtype, shape, data)
 }
@@ -299,7 +313,11 @@ pub fn from_json(v: serde_json::Value) -> Result<Field, BadRequest> {
                     .map_err(|e| BadRequest::new(format!("__numpy__: bad base64: {e}")))?;
                 let dtype = match o.remove("dtype") {
                     Some(J::String(s)) => s,
-                    _ => return Err(BadRequest::new("__numpy__: `dtype` must be a string".into())),
+                    _ => {
+                        return Err(BadRequest::new(
+                            "__numpy__: `dtype` must be a string".into(),
+                        ))
+                    }
                 };
                 let shape = match o.remove("shape") {
                     Some(J::Array(a)) => a

@@ -32,7 +32,10 @@ async fn act_json_numpy() {
     }
     // The exact reply encoding: a list of json_numpy dicts, keys in json_numpy's order.
     assert!(reply.starts_with("[{\"__numpy__\":\""), "{reply}");
-    assert!(reply.contains("\"dtype\":\"<f4\",\"shape\":[7]}"), "{reply}");
+    assert!(
+        reply.contains("\"dtype\":\"<f4\",\"shape\":[7]}"),
+        "{reply}"
+    );
 
     // Any key containing "wrist" is the wrist camera (OFT convention); float64 state works.
     let body = json!({
@@ -79,7 +82,10 @@ async fn act_sessions_keep_history() {
     assert_eq!(call(2.0, None, false).await, [1.0, 1.0, 1.0, 2.0]);
     assert_eq!(call(5.0, Some("robot-b"), false).await, [5.0; 4]);
     assert_eq!(call(3.0, None, false).await, [1.0, 1.0, 2.0, 3.0]);
-    assert_eq!(call(6.0, Some("robot-b"), false).await, [5.0, 5.0, 5.0, 6.0]);
+    assert_eq!(
+        call(6.0, Some("robot-b"), false).await,
+        [5.0, 5.0, 5.0, 6.0]
+    );
     assert_eq!(call(9.0, None, true).await, [9.0; 4]);
     srv.shutdown().await.unwrap();
 }
@@ -104,7 +110,11 @@ async fn act_errors_are_json_4xx() {
     let (c, b) = http(srv.addr, "POST", "/act", body.to_string().as_bytes()).await;
     check(c, &b, 400, "camera `image`");
     let mut body = oft_body(&state, "x", 0, 0);
-    body["state"] = jnp("<f4", &[8], &f32_bytes(&[1.0, 1.0, f32::NAN, 1.0, 1.0, 1.0, 1.0, 1.0]));
+    body["state"] = jnp(
+        "<f4",
+        &[8],
+        &f32_bytes(&[1.0, 1.0, f32::NAN, 1.0, 1.0, 1.0, 1.0, 1.0]),
+    );
     let (c, b) = http(srv.addr, "POST", "/act", body.to_string().as_bytes()).await;
     check(c, &b, 400, "not finite");
     let mut body = oft_body(&state, "x", 0, 0);
@@ -135,7 +145,9 @@ async fn act_errors_are_json_4xx() {
     let (c, b) = http_raw(srv.addr, head.as_bytes()).await;
     check(c, &b, 413, "limited");
     // Chunked body over the limit: 413 too.
-    let mut raw = b"POST /act HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\nConnection: close\r\n\r\n".to_vec();
+    let mut raw =
+        b"POST /act HTTP/1.1\r\nHost: x\r\nTransfer-Encoding: chunked\r\nConnection: close\r\n\r\n"
+            .to_vec();
     for _ in 0..20 {
         raw.extend_from_slice(format!("{:x}\r\n", 100_000).as_bytes());
         raw.extend(std::iter::repeat_n(b' ', 100_000));
@@ -174,10 +186,16 @@ async fn slow_headers_are_dropped() {
     let srv = start(Mock::new(0), cfg).await;
     use tokio::io::{AsyncReadExt, AsyncWriteExt};
     let mut sock = tokio::net::TcpStream::connect(srv.addr).await.unwrap();
-    sock.write_all(b"POST /act HTTP/1.1\r\nHost: x\r\n").await.unwrap();
+    sock.write_all(b"POST /act HTTP/1.1\r\nHost: x\r\n")
+        .await
+        .unwrap();
     let t0 = std::time::Instant::now();
     let mut buf = Vec::new();
-    let r = tokio::time::timeout(std::time::Duration::from_secs(5), sock.read_to_end(&mut buf)).await;
+    let r = tokio::time::timeout(
+        std::time::Duration::from_secs(5),
+        sock.read_to_end(&mut buf),
+    )
+    .await;
     assert!(r.is_ok(), "connection not closed");
     assert!(t0.elapsed() < std::time::Duration::from_secs(3));
     srv.shutdown().await.unwrap();

@@ -31,7 +31,11 @@ fn without(key: &str) -> Value {
 /// An `__ndarray__` map with the given (bin) keys.
 fn ndmap(entries: Vec<(&str, Value)>) -> Value {
     let mut m = vec![(Value::Binary(b"__ndarray__".to_vec()), Value::Boolean(true))];
-    m.extend(entries.into_iter().map(|(k, v)| (Value::Binary(k.as_bytes().to_vec()), v)));
+    m.extend(
+        entries
+            .into_iter()
+            .map(|(k, v)| (Value::Binary(k.as_bytes().to_vec()), v)),
+    );
     Value::Map(m)
 }
 
@@ -47,50 +51,188 @@ fn bad_frames(rng: &mut ChaCha8Rng) -> Vec<(String, Message)> {
     let full = pack(&Value::Map(valid()));
     for i in 0..60 {
         let cut = rng.random_range(0..full.len());
-        v.push((format!("truncated #{i} at {cut}"), bin(full[..cut].to_vec())));
+        v.push((
+            format!("truncated #{i} at {cut}"),
+            bin(full[..cut].to_vec()),
+        ));
     }
     let st = |x: &[f64]| nd("<f8", &[x.len()], f64_bytes(x));
     let wrong: Vec<(&str, Value)> = vec![
         ("not a map", Value::Array(vec![Value::from(1)])),
         ("nil", Value::Nil),
         ("image is a str", with("observation/image", s("pixels"))),
-        ("image is float", with("observation/image", nd("<f4", &[4, 4, 3], vec![0; 192]))),
-        ("image CHW", with("observation/image", nd("|u1", &[3, 4, 4], vec![0; 48]))),
-        ("image 2-D", with("observation/image", nd("|u1", &[4, 12], vec![0; 48]))),
-        ("image empty", with("observation/image", nd("|u1", &[0, 4, 3], vec![]))),
-        ("image too wide", with("observation/image", nd("|u1", &[1, 600, 3], vec![0; 1800]))),
-        ("image data short", with("observation/image", nd("|u1", &[4, 4, 3], vec![0; 47]))),
-        ("image huge shape", with("observation/image", nd("|u1", &[1 << 40, 1 << 40, 3], vec![0; 12]))),
-        ("image shape overflow", with("observation/image", nd("|u1", &[usize::MAX, 2, 3], vec![0; 6]))),
-        ("image too many dims", with("observation/image", nd("|u1", &[1; 12], vec![0; 1]))),
-        ("image bad dtype", with("observation/image", nd("<c8", &[1, 1, 3], vec![0; 24]))),
-        ("image object dtype", with("observation/image", nd("|O", &[1, 1, 3], vec![0; 24]))),
+        (
+            "image is float",
+            with("observation/image", nd("<f4", &[4, 4, 3], vec![0; 192])),
+        ),
+        (
+            "image CHW",
+            with("observation/image", nd("|u1", &[3, 4, 4], vec![0; 48])),
+        ),
+        (
+            "image 2-D",
+            with("observation/image", nd("|u1", &[4, 12], vec![0; 48])),
+        ),
+        (
+            "image empty",
+            with("observation/image", nd("|u1", &[0, 4, 3], vec![])),
+        ),
+        (
+            "image too wide",
+            with("observation/image", nd("|u1", &[1, 600, 3], vec![0; 1800])),
+        ),
+        (
+            "image data short",
+            with("observation/image", nd("|u1", &[4, 4, 3], vec![0; 47])),
+        ),
+        (
+            "image huge shape",
+            with(
+                "observation/image",
+                nd("|u1", &[1 << 40, 1 << 40, 3], vec![0; 12]),
+            ),
+        ),
+        (
+            "image shape overflow",
+            with(
+                "observation/image",
+                nd("|u1", &[usize::MAX, 2, 3], vec![0; 6]),
+            ),
+        ),
+        (
+            "image too many dims",
+            with("observation/image", nd("|u1", &[1; 12], vec![0; 1])),
+        ),
+        (
+            "image bad dtype",
+            with("observation/image", nd("<c8", &[1, 1, 3], vec![0; 24])),
+        ),
+        (
+            "image object dtype",
+            with("observation/image", nd("|O", &[1, 1, 3], vec![0; 24])),
+        ),
         ("missing image", without("observation/image")),
         ("missing wrist", without("observation/wrist_image")),
         ("missing state", without("observation/state")),
         ("missing prompt", without("prompt")),
         ("state is a str", with("observation/state", s("1,2,3"))),
-        ("state bool", with("observation/state", nd("|b1", &[8], vec![1; 8]))),
+        (
+            "state bool",
+            with("observation/state", nd("|b1", &[8], vec![1; 8])),
+        ),
         ("state wrong dim", with("observation/state", st(&[1.0; 7]))),
-        ("state 2-D", with("observation/state", nd("<f8", &[2, 8], f64_bytes(&[0.0; 16])))),
-        ("state NaN", with("observation/state", st(&[1.0, f64::NAN, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]))),
-        ("state +inf", with("observation/state", st(&[f64::INFINITY; 8]))),
-        ("state -inf", with("observation/state", st(&[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, f64::NEG_INFINITY]))),
-        ("state f64 overflows f32", with("observation/state", st(&[1e300; 8]))),
-        ("state list with str", with("observation/state", Value::Array(vec![s("a"); 8]))),
-        ("state list NaN", with("observation/state", Value::Array(vec![Value::F64(f64::NAN); 8]))),
-        ("history wrong rows", with("observation/state_history", nd("<f8", &[3, 8], f64_bytes(&[0.0; 24])))),
-        ("history mismatched state", with("observation/state_history", nd("<f8", &[4, 8], f64_bytes(&[0.0; 32])))),
-        ("history ragged list", with("observation/state_history", Value::Array(vec![Value::Array(vec![Value::from(1.0)]), Value::Array(vec![])]))),
+        (
+            "state 2-D",
+            with(
+                "observation/state",
+                nd("<f8", &[2, 8], f64_bytes(&[0.0; 16])),
+            ),
+        ),
+        (
+            "state NaN",
+            with(
+                "observation/state",
+                st(&[1.0, f64::NAN, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0]),
+            ),
+        ),
+        (
+            "state +inf",
+            with("observation/state", st(&[f64::INFINITY; 8])),
+        ),
+        (
+            "state -inf",
+            with(
+                "observation/state",
+                st(&[1.0, 1.0, 1.0, 1.0, 1.0, 1.0, 1.0, f64::NEG_INFINITY]),
+            ),
+        ),
+        (
+            "state f64 overflows f32",
+            with("observation/state", st(&[1e300; 8])),
+        ),
+        (
+            "state list with str",
+            with("observation/state", Value::Array(vec![s("a"); 8])),
+        ),
+        (
+            "state list NaN",
+            with(
+                "observation/state",
+                Value::Array(vec![Value::F64(f64::NAN); 8]),
+            ),
+        ),
+        (
+            "history wrong rows",
+            with(
+                "observation/state_history",
+                nd("<f8", &[3, 8], f64_bytes(&[0.0; 24])),
+            ),
+        ),
+        (
+            "history mismatched state",
+            with(
+                "observation/state_history",
+                nd("<f8", &[4, 8], f64_bytes(&[0.0; 32])),
+            ),
+        ),
+        (
+            "history ragged list",
+            with(
+                "observation/state_history",
+                Value::Array(vec![
+                    Value::Array(vec![Value::from(1.0)]),
+                    Value::Array(vec![]),
+                ]),
+            ),
+        ),
         ("prompt int", with("prompt", Value::from(5))),
         ("prompt huge", with("prompt", s(&"x".repeat(10_000)))),
         ("reset not bool", with("reset", s("yes"))),
-        ("ndarray data not bytes", with("observation/image", ndmap(vec![("data", Value::from(3)), ("dtype", s("|u1")), ("shape", Value::Array(vec![]))]))),
-        ("ndarray no shape", with("observation/image", ndmap(vec![("data", Value::Binary(vec![])), ("dtype", s("|u1"))]))),
-        ("ndarray negative shape", with("observation/image", ndmap(vec![("data", Value::Binary(vec![])), ("dtype", s("|u1")), ("shape", Value::Array(vec![Value::from(-1)]))]))),
-        ("ndarray dtype not str", with("observation/image", ndmap(vec![("data", Value::Binary(vec![0; 3])), ("dtype", Value::from(1)), ("shape", Value::Array(vec![Value::from(3)]))]))),
+        (
+            "ndarray data not bytes",
+            with(
+                "observation/image",
+                ndmap(vec![
+                    ("data", Value::from(3)),
+                    ("dtype", s("|u1")),
+                    ("shape", Value::Array(vec![])),
+                ]),
+            ),
+        ),
+        (
+            "ndarray no shape",
+            with(
+                "observation/image",
+                ndmap(vec![("data", Value::Binary(vec![])), ("dtype", s("|u1"))]),
+            ),
+        ),
+        (
+            "ndarray negative shape",
+            with(
+                "observation/image",
+                ndmap(vec![
+                    ("data", Value::Binary(vec![])),
+                    ("dtype", s("|u1")),
+                    ("shape", Value::Array(vec![Value::from(-1)])),
+                ]),
+            ),
+        ),
+        (
+            "ndarray dtype not str",
+            with(
+                "observation/image",
+                ndmap(vec![
+                    ("data", Value::Binary(vec![0; 3])),
+                    ("dtype", Value::from(1)),
+                    ("shape", Value::Array(vec![Value::from(3)])),
+                ]),
+            ),
+        ),
         ("ext value", with("prompt", Value::Ext(5, vec![1, 2]))),
-        ("int map key", Value::Map(vec![(Value::from(1), Value::from(2))])),
+        (
+            "int map key",
+            Value::Map(vec![(Value::from(1), Value::from(2))]),
+        ),
     ];
     for (name, val) in wrong {
         v.push((name.to_string(), bin(pack(&val))));
@@ -100,12 +242,21 @@ fn bad_frames(rng: &mut ChaCha8Rng) -> Vec<(String, Message)> {
     let mut many = vec![0xdd, 0x00, 0x08, 0x00, 0x00];
     many.extend(std::iter::repeat_n(0xc0u8, 512 * 1024));
     v.push(("512k nils".into(), bin(many)));
-    v.push(("array32 claims 4G".into(), bin(vec![0xdd, 0xff, 0xff, 0xff, 0xff])));
-    v.push(("bin32 claims 4G".into(), bin(vec![0xc6, 0xff, 0xff, 0xff, 0xff, 0x00])));
+    v.push((
+        "array32 claims 4G".into(),
+        bin(vec![0xdd, 0xff, 0xff, 0xff, 0xff]),
+    ));
+    v.push((
+        "bin32 claims 4G".into(),
+        bin(vec![0xc6, 0xff, 0xff, 0xff, 0xff, 0x00]),
+    ));
     let mut trailing = full.clone();
     trailing.push(0xc0);
     v.push(("trailing byte".into(), bin(trailing)));
-    v.push(("text frame".into(), Message::Text("{\"prompt\": \"x\"}".into())));
+    v.push((
+        "text frame".into(),
+        Message::Text("{\"prompt\": \"x\"}".into()),
+    ));
     v.push(("empty binary".into(), bin(vec![])));
     v
 }
@@ -175,38 +326,77 @@ async fn fuzz_websocket_and_http() {
     let mut bodies: Vec<(String, Vec<u8>)> = Vec::new();
     for i in 0..40 {
         let n = rng.random_range(0..200);
-        bodies.push((format!("random #{i}"), (0..n).map(|_| rng.random()).collect()));
+        bodies.push((
+            format!("random #{i}"),
+            (0..n).map(|_| rng.random()).collect(),
+        ));
     }
     for i in 0..40 {
         let cut = rng.random_range(0..text.len());
-        bodies.push((format!("truncated json #{i}"), text.as_bytes()[..cut].to_vec()));
+        bodies.push((
+            format!("truncated json #{i}"),
+            text.as_bytes()[..cut].to_vec(),
+        ));
     }
     let mutate = |f: &dyn Fn(&mut serde_json::Value)| {
         let mut v = valid_json.clone();
         f(&mut v);
         v.to_string().into_bytes()
     };
-    bodies.push(("state NaN".into(), mutate(&|v| v["state"] = jnp("<f4", &[8], &f32_bytes(&[f32::NAN; 8])))));
-    bodies.push(("state dim".into(), mutate(&|v| v["state"] = jnp("<f4", &[3], &f32_bytes(&[0.0; 3])))));
-    bodies.push(("state list".into(), mutate(&|v| v["state"] = serde_json::json!([1, 2, "x"]))));
-    bodies.push(("image dtype".into(), mutate(&|v| v["full_image"]["dtype"] = "<f8".into())));
-    bodies.push(("image shape".into(), mutate(&|v| v["full_image"]["shape"] = serde_json::json!([-1, 3]))));
-    bodies.push(("huge shape".into(), mutate(&|v| v["full_image"]["shape"] = serde_json::json!([u64::MAX, 3, 3]))));
-    bodies.push(("numpy not str".into(), mutate(&|v| v["full_image"]["__numpy__"] = 5.into())));
-    bodies.push(("no instruction".into(), mutate(&|v| { v.as_object_mut().unwrap().remove("instruction"); })));
-    bodies.push(("encoded garbage".into(), br#"{"encoded": "{nope"}"#.to_vec()));
+    bodies.push((
+        "state NaN".into(),
+        mutate(&|v| v["state"] = jnp("<f4", &[8], &f32_bytes(&[f32::NAN; 8]))),
+    ));
+    bodies.push((
+        "state dim".into(),
+        mutate(&|v| v["state"] = jnp("<f4", &[3], &f32_bytes(&[0.0; 3]))),
+    ));
+    bodies.push((
+        "state list".into(),
+        mutate(&|v| v["state"] = serde_json::json!([1, 2, "x"])),
+    ));
+    bodies.push((
+        "image dtype".into(),
+        mutate(&|v| v["full_image"]["dtype"] = "<f8".into()),
+    ));
+    bodies.push((
+        "image shape".into(),
+        mutate(&|v| v["full_image"]["shape"] = serde_json::json!([-1, 3])),
+    ));
+    bodies.push((
+        "huge shape".into(),
+        mutate(&|v| v["full_image"]["shape"] = serde_json::json!([u64::MAX, 3, 3])),
+    ));
+    bodies.push((
+        "numpy not str".into(),
+        mutate(&|v| v["full_image"]["__numpy__"] = 5.into()),
+    ));
+    bodies.push((
+        "no instruction".into(),
+        mutate(&|v| {
+            v.as_object_mut().unwrap().remove("instruction");
+        }),
+    ));
+    bodies.push((
+        "encoded garbage".into(),
+        br#"{"encoded": "{nope"}"#.to_vec(),
+    ));
     bodies.push(("deep json".into(), "[".repeat(100_000).into_bytes()));
     bodies.push(("empty".into(), vec![]));
     let n_http = bodies.len();
     for (name, body) in bodies {
         let (code, reply) = http(srv.addr, "POST", "/act", &body).await;
         assert!((400..500).contains(&code), "{name}: {code} {reply}");
-        let v: serde_json::Value = serde_json::from_str(&reply).unwrap_or_else(|e| panic!("{name}: {e} {reply}"));
+        let v: serde_json::Value =
+            serde_json::from_str(&reply).unwrap_or_else(|e| panic!("{name}: {e} {reply}"));
         assert!(v["error"].is_string(), "{name}: {reply}");
     }
 
     // The long-lived connection and fresh ones still get correct answers.
-    assert_eq!(actions_of(&infer(&mut good, valid()).await)[0][0], want[0][0]);
+    assert_eq!(
+        actions_of(&infer(&mut good, valid()).await)[0][0],
+        want[0][0]
+    );
     let (mut fresh, _) = connect(srv.addr).await;
     assert_eq!(actions_of(&infer(&mut fresh, valid()).await), want);
     let (code, reply) = http(srv.addr, "POST", "/act", text.as_bytes()).await;
@@ -231,7 +421,8 @@ async fn panicking_policy_in_a_batch_only_fails_its_own_request() {
     for (i, prompt) in ["ok1", "panic", "ok2"].into_iter().enumerate() {
         tasks.push(tokio::spawn(async move {
             let (mut ws, _) = connect(addr).await;
-            let msg = Message::Binary(pack(&Value::Map(libero_obs(&[i as f64; 8], prompt, 0, 0))).into());
+            let msg =
+                Message::Binary(pack(&Value::Map(libero_obs(&[i as f64; 8], prompt, 0, 0))).into());
             (prompt, send_raw(&mut ws, msg).await)
         }));
     }

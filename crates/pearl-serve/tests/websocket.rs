@@ -145,7 +145,9 @@ async fn alternative_keys_and_scalars() {
     // openpi __ctrl__ messages are acknowledged.
     let ctrl = Value::Map(vec![(s("__ctrl__"), s("episode_start"))]);
     match send_raw(&mut ws, Message::Binary(pack(&ctrl).into())).await {
-        Outcome::Reply(v) => assert_eq!(get(&v, "__ack__").unwrap().as_str(), Some("episode_start")),
+        Outcome::Reply(v) => {
+            assert_eq!(get(&v, "__ack__").unwrap().as_str(), Some("episode_start"))
+        }
         other => panic!("{other:?}"),
     }
     srv.shutdown().await.unwrap();

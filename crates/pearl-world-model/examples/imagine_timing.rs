@@ -10,7 +10,10 @@ use pearl_nn::store::ParamStore;
 use pearl_world_model::{LatentWorldModel, Uwm, UwmConfig};
 
 fn main() -> anyhow::Result<()> {
-    let args: Vec<usize> = std::env::args().skip(1).filter_map(|a| a.parse().ok()).collect();
+    let args: Vec<usize> = std::env::args()
+        .skip(1)
+        .filter_map(|a| a.parse().ok())
+        .collect();
     let reps = *args.first().unwrap_or(&5);
     let batch = *args.get(1).unwrap_or(&32);
     let k = *args.get(2).unwrap_or(&4);
@@ -34,7 +37,9 @@ fn main() -> anyhow::Result<()> {
         let _ = loss.to_scalar::<f32>()?;
         let t1 = Instant::now();
         let g = loss.backward()?;
-        let gc = g.get(cond.as_tensor()).ok_or_else(|| anyhow::anyhow!("no gradient at the condition"))?;
+        let gc = g
+            .get(cond.as_tensor())
+            .ok_or_else(|| anyhow::anyhow!("no gradient at the condition"))?;
         let _ = gc.abs()?.sum_all()?.to_scalar::<f32>()?;
         fwd.push(t1.duration_since(t0).as_secs_f64());
         tot.push(t0.elapsed().as_secs_f64());

@@ -49,7 +49,11 @@ pub struct SmallVaeConfig {
 #[serde(tag = "kind", rename_all = "snake_case")]
 pub enum CodecConfig {
     /// SDXL `AutoencoderKL` (stabilityai/sdxl-vae): latent = (z * scaling_factor - shift) / scale.
-    SdxlKl { scaling_factor: f64, shift: f64, scale: f64 },
+    SdxlKl {
+        scaling_factor: f64,
+        shift: f64,
+        scale: f64,
+    },
     Small(SmallVaeConfig),
 }
 
@@ -124,7 +128,11 @@ impl UwmConfig {
                 group_size: 16,
                 embed_dim: 768,
             },
-            codec: CodecConfig::SdxlKl { scaling_factor: 0.13025, shift: 0.0, scale: 3.0 },
+            codec: CodecConfig::SdxlKl {
+                scaling_factor: 0.13025,
+                shift: 0.0,
+                scale: 3.0,
+            },
         }
     }
 
@@ -184,7 +192,13 @@ impl UwmConfig {
     /// `(V, C, F, h, w)` of the predicted next-observation latent.
     pub fn latent_shape(&self) -> [usize; 5] {
         let hw = self.latent_hw();
-        [self.num_views, self.codec.latent_channels(), self.num_frames, hw, hw]
+        [
+            self.num_views,
+            self.codec.latent_channels(),
+            self.num_frames,
+            hw,
+            hw,
+        ]
     }
 
     /// `C * pf * ph * pw` (paper 128).
@@ -224,40 +238,75 @@ impl UwmConfig {
         }
         let net = self.obs_encoder.network_size();
         if net % self.codec.downsample() != 0 {
-            anyhow::bail!("image side {net} is not divisible by the codec's downsampling {}", self.codec.downsample());
+            anyhow::bail!(
+                "image side {net} is not divisible by the codec's downsampling {}",
+                self.codec.downsample()
+            );
         }
         if let CodecConfig::Small(c) = &self.codec {
             if c.image_size != net {
-                anyhow::bail!("codec.image_size {} != observation network size {net}", c.image_size);
+                anyhow::bail!(
+                    "codec.image_size {} != observation network size {net}",
+                    c.image_size
+                );
             }
             if c.widths.is_empty() || c.widths.iter().any(|w| c.groups == 0 || w % c.groups != 0) {
-                anyhow::bail!("codec widths {:?} must be non-empty multiples of groups {}", c.widths, c.groups);
+                anyhow::bail!(
+                    "codec widths {:?} must be non-empty multiples of groups {}",
+                    c.widths,
+                    c.groups
+                );
             }
         }
         if self.embed_dim % self.num_heads != 0 {
-            anyhow::bail!("embed_dim {} not divisible by num_heads {}", self.embed_dim, self.num_heads);
+            anyhow::bail!(
+                "embed_dim {} not divisible by num_heads {}",
+                self.embed_dim,
+                self.num_heads
+            );
         }
         if self.timestep_embed_dim < 4 || self.timestep_embed_dim % 2 != 0 {
-            anyhow::bail!("timestep_embed_dim {} must be even and >= 4", self.timestep_embed_dim);
+            anyhow::bail!(
+                "timestep_embed_dim {} must be even and >= 4",
+                self.timestep_embed_dim
+            );
         }
         let oe = &self.obs_encoder;
         if oe.widths.len() != 4 || oe.blocks.len() != 4 {
             anyhow::bail!("obs_encoder needs 4 stage widths and 4 block counts");
         }
-        if oe.group_size == 0 || oe.widths.iter().any(|w| *w < oe.group_size || w % (w / oe.group_size) != 0) {
-            anyhow::bail!("obs_encoder widths {:?} incompatible with group_size {}", oe.widths, oe.group_size);
+        if oe.group_size == 0
+            || oe
+                .widths
+                .iter()
+                .any(|w| *w < oe.group_size || w % (w / oe.group_size) != 0)
+        {
+            anyhow::bail!(
+                "obs_encoder widths {:?} incompatible with group_size {}",
+                oe.widths,
+                oe.group_size
+            );
         }
         if self.rollout_action_t >= self.ddim.num_train_steps {
-            anyhow::bail!("rollout_action_t {} >= num_train_steps {}", self.rollout_action_t, self.ddim.num_train_steps);
+            anyhow::bail!(
+                "rollout_action_t {} >= num_train_steps {}",
+                self.rollout_action_t,
+                self.ddim.num_train_steps
+            );
         }
-        if self.num_views == 0 || self.num_frames == 0 || self.action_len == 0 || self.action_dim == 0 {
+        if self.num_views == 0
+            || self.num_frames == 0
+            || self.action_len == 0
+            || self.action_dim == 0
+        {
             anyhow::bail!("num_views, num_frames, action_len and action_dim must be positive");
         }
         Ok(())
     }
 
     pub fn from_json(s: &str) -> anyhow::Result<Self> {
-        let c: Self = serde_json::from_str(s).map_err(|e| anyhow::anyhow!("invalid UWM config JSON: {e}"))?;
+        let c: Self =
+            serde_json::from_str(s).map_err(|e| anyhow::anyhow!("invalid UWM config JSON: {e}"))?;
         c.validate()?;
         Ok(c)
     }

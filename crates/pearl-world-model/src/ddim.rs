@@ -80,10 +80,17 @@ impl Ddim {
             .collect();
         if let Some(&t) = timesteps.first() {
             if t >= cfg.num_train_steps {
-                anyhow::bail!("DDIM: steps_offset {} pushes timestep {t} out of range", cfg.steps_offset);
+                anyhow::bail!(
+                    "DDIM: steps_offset {} pushes timestep {t} out of range",
+                    cfg.steps_offset
+                );
             }
         }
-        Ok(Self { cfg, alphas_cumprod, timesteps })
+        Ok(Self {
+            cfg,
+            alphas_cumprod,
+            timesteps,
+        })
     }
 
     pub fn uwm() -> Self {
@@ -187,9 +194,17 @@ mod tests {
         let d = Ddim::uwm();
         assert_eq!(d.timesteps(), &[90, 80, 70, 60, 50, 40, 30, 20, 10, 0]);
         assert_eq!(d.step_ratio(), 10);
-        let off = Ddim::new(DdimConfig { steps_offset: 1, ..DdimConfig::uwm() }).unwrap();
+        let off = Ddim::new(DdimConfig {
+            steps_offset: 1,
+            ..DdimConfig::uwm()
+        })
+        .unwrap();
         assert_eq!(off.timesteps()[0], 91);
-        assert!(Ddim::new(DdimConfig { num_inference_steps: 0, ..DdimConfig::uwm() }).is_err());
+        assert!(Ddim::new(DdimConfig {
+            num_inference_steps: 0,
+            ..DdimConfig::uwm()
+        })
+        .is_err());
     }
 
     /// Two steps computed by hand from the formula with explicit numbers.
@@ -253,7 +268,11 @@ mod tests {
         let eps = Var::new(&[0.1f64], &dev)?;
         let xt = Tensor::new(&[0.2f64], &dev)?;
         let out = d.step(eps.as_tensor(), 50, &xt)?.sum_all()?;
-        let g = out.backward()?.get(eps.as_tensor()).unwrap().to_vec1::<f64>()?[0];
+        let g = out
+            .backward()?
+            .get(eps.as_tensor())
+            .unwrap()
+            .to_vec1::<f64>()?[0];
         let (a, ap) = d.step_alphas(50)?;
         let want = -(1.0 - a).sqrt() * ap.sqrt() / a.sqrt() + (1.0 - ap).sqrt();
         assert!((g - want).abs() < 1e-12, "{g} vs {want}");

@@ -48,7 +48,10 @@ struct MishMlp {
 
 impl MishMlp {
     fn new(d_in: usize, hidden: usize, d_out: usize, vb: VarBuilder) -> Result<Self> {
-        Ok(Self { l0: lin(d_in, hidden, true, vb.pp("0"))?, l2: lin(hidden, d_out, true, vb.pp("2"))? })
+        Ok(Self {
+            l0: lin(d_in, hidden, true, vb.pp("0"))?,
+            l2: lin(hidden, d_out, true, vb.pp("2"))?,
+        })
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.l2.forward(&mish(&self.l0.forward(x)?)?)
@@ -138,17 +141,28 @@ impl DualNoisePredictionNet {
         let d = cfg.embed_dim;
         let c = cfg.codec.latent_channels();
         let [pf, ph, pw] = cfg.patch;
-        let n02 = Init::Randn { mean: 0.0, stdev: 0.02 };
+        let n02 = Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        };
         let vpe = vb.pp("obs_patchifier");
-        let patch_w = vpe.pp("patch_encoder").get_with_hints((d, c, pf, ph, pw), "weight", n02)?;
-        let patch_b = vpe.pp("patch_encoder").get_with_hints(d, "bias", Init::Const(0.0))?;
+        let patch_w = vpe
+            .pp("patch_encoder")
+            .get_with_hints((d, c, pf, ph, pw), "weight", n02)?;
+        let patch_b = vpe
+            .pp("patch_encoder")
+            .get_with_hints(d, "bias", Init::Const(0.0))?;
         let patch_decoder = lin(d, cfg.patch_dim(), true, vpe.pp("patch_decoder"))?;
         let hidden = cfg.action_dim.max(d) * cfg.mlp_ratio;
         let action_encoder = MishMlp::new(cfg.action_dim, hidden, d, vb.pp("action_encoder"))?;
         let action_decoder = MishMlp::new(d, hidden, cfg.action_dim, vb.pp("action_decoder"))?;
         let te = cfg.timestep_embed_dim;
-        let timestep_proj =
-            MishMlp::new(2 * te, te * cfg.mlp_ratio, te, vb.pp("timestep_embedding").pp("proj"))?;
+        let timestep_proj = MishMlp::new(
+            2 * te,
+            te * cfg.mlp_ratio,
+            te,
+            vb.pp("timestep_embedding").pp("proj"),
+        )?;
         let registers = vb.get_with_hints((1, cfg.num_registers, d), "registers", n02)?;
         let pos_embed = vb.get_with_hints((1, cfg.seq_len(), d), "pos_embed", n02)?;
         let blocks = (0..cfg.depth)
@@ -179,9 +193,21 @@ impl DualNoisePredictionNet {
     }
 
     /// `DualTimestepEncoder(t_action, t_obs)` -> (B, timestep_embed_dim).
-    pub fn timestep_embedding(&self, t_action: &[f64], t_obs: &[f64], dtype: DType, dev: &Device) -> Result<Tensor> {
+    pub fn timestep_embedding(
+        &self,
+        t_action: &[f64],
+        t_obs: &[f64],
+        dtype: DType,
+        dev: &Device,
+    ) -> Result<Tensor> {
         let te = self.cfg.timestep_embed_dim;
-        let e = Tensor::cat(&[uwm_sinusoidal(t_action, te, dtype, dev)?, uwm_sinusoidal(t_obs, te, dtype, dev)?], 1)?;
+        let e = Tensor::cat(
+            &[
+                uwm_sinusoidal(t_action, te, dtype, dev)?,
+                uwm_sinusoidal(t_obs, te, dtype, dev)?,
+            ],
+            1,
+        )?;
         self.timestep_proj.forward(&e)
     }
 
@@ -193,22 +219,33 @@ impl DualNoisePredictionNet {
     /// `obs_patchifier.patchify`: Conv3d with kernel = stride = patch, as a matmul on patches.
     pub fn embed_obs(&self, next_obs: &Tensor) -> Result<Tensor> {
         let p = patchify(next_obs, self.cfg.patch)?;
-        let w = self.patch_w.reshape((self.cfg.embed_dim, self.cfg.patch_dim()))?;
+        let w = self
+            .patch_w
+            .reshape((self.cfg.embed_dim, self.cfg.patch_dim()))?;
         pearl_nn::linear::matmul_t(&p, &w)?.broadcast_add(&self.patch_b)
     }
 
     /// Run the transformer on embedded action and observation tokens; `cond` is the full AdaLN
     /// input `[global_cond | temb]` (B, adaln_dim). Returns the head output for all tokens.
-    pub fn transformer(&self, action_tok: &Tensor, obs_tok: &Tensor, cond: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn transformer(
+        &self,
+        action_tok: &Tensor,
+        obs_tok: &Tensor,
+        cond: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
         let b = obs_tok.dim(0)?;
-        let regs = self.registers.broadcast_as((b, self.cfg.num_registers, self.cfg.embed_dim))?;
+        let regs = self
+            .registers
+            .broadcast_as((b, self.cfg.num_registers, self.cfg.embed_dim))?;
         let x = Tensor::cat(&[action_tok, obs_tok, &regs.contiguous()?], 1)?;
         let mut x = x.broadcast_add(&self.pos_embed)?;
         for blk in &self.blocks {
             x = blk.forward(&x, cond, train)?;
         }
         let m = self.head_ada.forward(cond)?;
-        self.head_linear.forward(&modulate(&self.norm_final(&x, train)?, &m[0], &m[1])?)
+        self.head_linear
+            .forward(&modulate(&self.norm_final(&x, train)?, &m[0], &m[1])?)
     }
 
     fn norm_final(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -224,7 +261,8 @@ impl DualNoisePredictionNet {
 
     /// Action noise prediction from head outputs: (B, L, A).
     pub fn decode_action(&self, head_out: &Tensor) -> Result<Tensor> {
-        self.action_decoder.forward(&head_out.narrow(1, 0, self.cfg.action_len)?)
+        self.action_decoder
+            .forward(&head_out.narrow(1, 0, self.cfg.action_len)?)
     }
 
     /// Full UWM `forward(global_cond, action, action_t, next_obs, next_obs_t)` ->
@@ -238,9 +276,19 @@ impl DualNoisePredictionNet {
         next_obs_t: &[f64],
         train: bool,
     ) -> Result<(Tensor, Tensor)> {
-        let temb = self.timestep_embedding(action_t, next_obs_t, global_cond.dtype(), global_cond.device())?;
+        let temb = self.timestep_embedding(
+            action_t,
+            next_obs_t,
+            global_cond.dtype(),
+            global_cond.device(),
+        )?;
         let cond = Tensor::cat(&[global_cond, &temb], D::Minus1)?;
-        let out = self.transformer(&self.embed_action(action)?, &self.embed_obs(next_obs)?, &cond, train)?;
+        let out = self.transformer(
+            &self.embed_action(action)?,
+            &self.embed_obs(next_obs)?,
+            &cond,
+            train,
+        )?;
         Ok((self.decode_action(&out)?, self.decode_obs(&out)?))
     }
 }

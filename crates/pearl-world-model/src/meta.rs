@@ -26,12 +26,18 @@ impl ShapeRecorder {
 
     /// Recorded names and shapes, sorted by name.
     pub fn shapes(&self) -> BTreeMap<String, Vec<usize>> {
-        self.shapes.lock().unwrap_or_else(|e| e.into_inner()).clone()
+        self.shapes
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .clone()
     }
 
     /// Total number of scalars recorded.
     pub fn num_params(&self) -> usize {
-        self.shapes().values().map(|s| s.iter().product::<usize>()).sum()
+        self.shapes()
+            .values()
+            .map(|s| s.iter().product::<usize>())
+            .sum()
     }
 }
 

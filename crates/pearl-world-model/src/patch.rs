@@ -63,12 +63,26 @@ mod tests {
         assert_eq!(d, 0.0);
         // Token 1 of view 0 = patch (t=0, h=0, w=1): its first entry is x[0, 0, c=0, f=0, 0, 4].
         let xv = x.to_dtype(DType::F32)?;
-        let want = xv.get(0)?.get(0)?.get(0)?.get(0)?.get(0)?.get(4)?.to_scalar::<f32>()?;
+        let want = xv
+            .get(0)?
+            .get(0)?
+            .get(0)?
+            .get(0)?
+            .get(0)?
+            .get(4)?
+            .to_scalar::<f32>()?;
         assert_eq!(tok.get(0)?.get(1)?.get(0)?.to_scalar::<f32>()?, want);
         // Entry order inside a token is (c, pf, ph, pw): entry 1 is pw = 1.
         assert_eq!(tok.get(0)?.get(0)?.get(1)?.to_scalar::<f32>()?, 1.0);
         // Token 4 is the first token of view 1.
-        let v1 = xv.get(0)?.get(1)?.get(0)?.get(0)?.get(0)?.get(0)?.to_scalar::<f32>()?;
+        let v1 = xv
+            .get(0)?
+            .get(1)?
+            .get(0)?
+            .get(0)?
+            .get(0)?
+            .get(0)?
+            .to_scalar::<f32>()?;
         assert_eq!(tok.get(0)?.get(4)?.get(0)?.to_scalar::<f32>()?, v1);
         assert!(patchify(&x, [2, 3, 4]).is_err());
         assert!(unpatchify(&tok, [2, 4, 2, 8, 4], [2, 4, 4]).is_err());

@@ -22,8 +22,19 @@ fn gn(channels: usize, group_size: usize, vb: VarBuilder) -> Result<GroupNorm> {
     candle_nn::group_norm(groups, channels, 1e-5, vb)
 }
 
-fn conv(cin: usize, cout: usize, k: usize, stride: usize, pad: usize, vb: VarBuilder) -> Result<Conv2d> {
-    let cfg = Conv2dConfig { padding: pad, stride, ..Default::default() };
+fn conv(
+    cin: usize,
+    cout: usize,
+    k: usize,
+    stride: usize,
+    pad: usize,
+    vb: VarBuilder,
+) -> Result<Conv2d> {
+    let cfg = Conv2dConfig {
+        padding: pad,
+        stride,
+        ..Default::default()
+    };
     candle_nn::conv2d_no_bias(cin, cout, k, cfg, vb)
 }
 
@@ -132,7 +143,12 @@ impl ResNetGn {
             layers.push(blocks);
         }
         let fc = Linear::new(cin, cfg.embed_dim, true, vb.pp("fc"))?;
-        Ok(Self { conv1, bn1, layers, fc })
+        Ok(Self {
+            conv1,
+            bn1,
+            layers,
+            fc,
+        })
     }
 
     /// `x`: ImageNet-normalised images (N, 3, S, S) -> (N, embed_dim).
@@ -152,8 +168,12 @@ impl ResNetGn {
 /// ImageNet normalisation of (N, 3, S, S) images in [0, 1].
 pub fn imagenet_normalize(x: &Tensor) -> Result<Tensor> {
     let dev = x.device();
-    let mean = Tensor::new(&IMAGENET_MEAN, dev)?.to_dtype(x.dtype())?.reshape((1, 3, 1, 1))?;
-    let std = Tensor::new(&IMAGENET_STD, dev)?.to_dtype(x.dtype())?.reshape((1, 3, 1, 1))?;
+    let mean = Tensor::new(&IMAGENET_MEAN, dev)?
+        .to_dtype(x.dtype())?
+        .reshape((1, 3, 1, 1))?;
+    let std = Tensor::new(&IMAGENET_STD, dev)?
+        .to_dtype(x.dtype())?
+        .reshape((1, 3, 1, 1))?;
     x.broadcast_sub(&mean)?.broadcast_div(&std)
 }
 

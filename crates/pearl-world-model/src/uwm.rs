@@ -34,11 +34,21 @@ impl RolloutNoise {
         Self::draw_on(batch, cfg, rng, DType::F32, &Device::Cpu)
     }
 
-    pub fn draw_on(batch: usize, cfg: &UwmConfig, rng: &mut Rng, dtype: DType, dev: &Device) -> Result<Self> {
+    pub fn draw_on(
+        batch: usize,
+        cfg: &UwmConfig,
+        rng: &mut Rng,
+        dtype: DType,
+        dev: &Device,
+    ) -> Result<Self> {
         let action = rng.randn((batch, cfg.action_len, cfg.action_dim), dtype, dev)?;
         let [v, c, f, h, w] = cfg.latent_shape();
         let obs = rng.randn(vec![batch, v, c, f, h, w], dtype, dev)?;
-        Ok(Self { action, obs, action_t: cfg.rollout_action_t })
+        Ok(Self {
+            action,
+            obs,
+            action_t: cfg.rollout_action_t,
+        })
     }
 
     /// Same noise, another action timestep (e.g. 99, UWM's video-only value).
@@ -52,7 +62,11 @@ impl RolloutNoise {
     }
 
     pub fn to_dtype(&self, dtype: DType) -> Result<Self> {
-        Ok(Self { action: self.action.to_dtype(dtype)?, obs: self.obs.to_dtype(dtype)?, action_t: self.action_t })
+        Ok(Self {
+            action: self.action.to_dtype(dtype)?,
+            obs: self.obs.to_dtype(dtype)?,
+            action_t: self.action_t,
+        })
     }
 
     /// Rows `idx` of this template (e.g. to share one template across CRG-PRL branches).
@@ -101,8 +115,16 @@ pub struct Uwm<C: LatentCodec> {
 impl Uwm<SdxlVae> {
     /// Paper preset (SDXL VAE). `vb` at the UWM root.
     pub fn sdxl(cfg: &UwmConfig, vb: VarBuilder) -> anyhow::Result<Self> {
-        let CodecConfig::SdxlKl { scaling_factor, shift, scale } = cfg.codec else {
-            anyhow::bail!("Uwm::sdxl needs codec kind `sdxl_kl`, config has {:?}", cfg.codec);
+        let CodecConfig::SdxlKl {
+            scaling_factor,
+            shift,
+            scale,
+        } = cfg.codec
+        else {
+            anyhow::bail!(
+                "Uwm::sdxl needs codec kind `sdxl_kl`, config has {:?}",
+                cfg.codec
+            );
         };
         let codec = SdxlVae::new(scaling_factor, shift, scale, vb.pp("obs_encoder").pp("vae"))?;
         Self::with_codec(cfg, codec, vb)
@@ -113,7 +135,10 @@ impl Uwm<SmallVae> {
     /// Small preset (own VAE at `obs_encoder.vae`). `vb` at the UWM root.
     pub fn small(cfg: &UwmConfig, vb: VarBuilder) -> anyhow::Result<Self> {
         let CodecConfig::Small(vc) = &cfg.codec else {
-            anyhow::bail!("Uwm::small needs codec kind `small`, config has {:?}", cfg.codec);
+            anyhow::bail!(
+                "Uwm::small needs codec kind `small`, config has {:?}",
+                cfg.codec
+            );
         };
         let codec = SmallVae::new(vc, vb.pp("obs_encoder").pp("vae"))?;
         Self::with_codec(cfg, codec, vb)
@@ -123,13 +148,26 @@ impl Uwm<SmallVae> {
 impl<C: LatentCodec> Uwm<C> {
     pub fn with_codec(cfg: &UwmConfig, codec: C, vb: VarBuilder) -> anyhow::Result<Self> {
         cfg.validate()?;
-        if codec.latent_channels() != cfg.codec.latent_channels() || codec.downsample() != cfg.codec.downsample() {
+        if codec.latent_channels() != cfg.codec.latent_channels()
+            || codec.downsample() != cfg.codec.downsample()
+        {
             anyhow::bail!("codec does not match config {:?}", cfg.codec);
         }
-        let img_encoder = ResNetGn::new(&cfg.obs_encoder, vb.pp("obs_encoder").pp("img_encoder").pp("model"))?;
+        let img_encoder = ResNetGn::new(
+            &cfg.obs_encoder,
+            vb.pp("obs_encoder").pp("img_encoder").pp("model"),
+        )?;
         let net = DualNoisePredictionNet::new(cfg, vb.pp("noise_pred_net"))?;
         let ddim = Ddim::new(cfg.ddim.clone())?;
-        Ok(Self { cfg: cfg.clone(), img_encoder, codec, net, ddim, dtype: vb.dtype(), device: vb.device().clone() })
+        Ok(Self {
+            cfg: cfg.clone(),
+            img_encoder,
+            codec,
+            net,
+            ddim,
+            dtype: vb.dtype(),
+            device: vb.device().clone(),
+        })
     }
 
     pub fn config(&self) -> &UwmConfig {
@@ -147,7 +185,8 @@ impl<C: LatentCodec> Uwm<C> {
 
     /// Per-image features of ResNet-ready images (N, 3, S', S') in [0, 1] -> (N, embed).
     fn image_features(&self, x: &Tensor) -> Result<Tensor> {
-        self.img_encoder.forward(&imagenet_normalize(&x.to_dtype(self.dtype)?)?)
+        self.img_encoder
+            .forward(&imagenet_normalize(&x.to_dtype(self.dtype)?)?)
     }
 
     /// Flatten a (B, V*F, 3, S, S) or (B, V, F, 3, S, S) window to (B*V*F, 3, S, S).
@@ -186,7 +225,10 @@ impl<C: LatentCodec> Uwm<C> {
         let x = resize_and_crop(x, oe.resize, oe.crop)?;
         let n = oe.network_size();
         if x.dim(2)? != n || x.dim(3)? != n {
-            candle_core::bail!("images of {:?} do not give {n} x {n} after resize/crop", x.dims());
+            candle_core::bail!(
+                "images of {:?} do not give {n} x {n} after resize/crop",
+                x.dims()
+            );
         }
         Ok(x)
     }
@@ -196,7 +238,9 @@ impl<C: LatentCodec> Uwm<C> {
     /// transform to current and next observations).
     pub fn encode_frames(&self, images: &Tensor) -> Result<Tensor> {
         let (b, x) = self.flatten_window(images)?;
-        let z = self.codec.encode(&self.transform(&x)?.to_dtype(self.dtype)?)?;
+        let z = self
+            .codec
+            .encode(&self.transform(&x)?.to_dtype(self.dtype)?)?;
         self.frames_to_latent(b, &z)
     }
 
@@ -208,11 +252,26 @@ impl<C: LatentCodec> Uwm<C> {
     }
 
     /// One noise prediction for the observation latent, the action tokens given.
-    fn predict_obs_eps(&self, cond: &Tensor, action_tok: &Tensor, x: &Tensor, t_a: usize, t_o: usize, train: bool) -> Result<Tensor> {
+    fn predict_obs_eps(
+        &self,
+        cond: &Tensor,
+        action_tok: &Tensor,
+        x: &Tensor,
+        t_a: usize,
+        t_o: usize,
+        train: bool,
+    ) -> Result<Tensor> {
         let b = cond.dim(0)?;
-        let temb = self.net.timestep_embedding(&vec![t_a as f64; b], &vec![t_o as f64; b], self.dtype, &self.device)?;
+        let temb = self.net.timestep_embedding(
+            &vec![t_a as f64; b],
+            &vec![t_o as f64; b],
+            self.dtype,
+            &self.device,
+        )?;
         let c = Tensor::cat(&[cond, &temb], D::Minus1)?;
-        let out = self.net.transformer(action_tok, &self.net.embed_obs(x)?, &c, train)?;
+        let out = self
+            .net
+            .transformer(action_tok, &self.net.embed_obs(x)?, &c, train)?;
         self.net.decode_obs(&out)
     }
 
@@ -239,18 +298,28 @@ impl<C: LatentCodec> Uwm<C> {
     ) -> Result<Tensor> {
         let b = self.check_cond(cond)?;
         let ta = vec![self.cfg.ddim.num_train_steps - 1; b];
-        let noisy_action = self.ddim.add_noise(&action_noise.zeros_like()?, action_noise, &ta)?;
+        let noisy_action = self
+            .ddim
+            .add_noise(&action_noise.zeros_like()?, action_noise, &ta)?;
         let noisy_obs = self.ddim.add_noise(next_obs_latent, obs_noise, t_obs)?;
         let taf: Vec<f64> = ta.iter().map(|&t| t as f64).collect();
         let tof: Vec<f64> = t_obs.iter().map(|&t| t as f64).collect();
-        let (_, pred) = self.net.forward(cond, &noisy_action, &taf, &noisy_obs, &tof, train)?;
+        let (_, pred) = self
+            .net
+            .forward(cond, &noisy_action, &taf, &noisy_obs, &tof, train)?;
         (pred - obs_noise)?.sqr()?.mean_all()
     }
 
     /// Draw the noise of one video-only training step: per-sample timesteps in `0..T`,
     /// observation noise and action noise.
-    pub fn draw_video_noise(&self, batch: usize, rng: &mut Rng) -> Result<(Vec<usize>, Tensor, Tensor)> {
-        let t: Vec<usize> = (0..batch).map(|_| rng.below(self.cfg.ddim.num_train_steps)).collect();
+    pub fn draw_video_noise(
+        &self,
+        batch: usize,
+        rng: &mut Rng,
+    ) -> Result<(Vec<usize>, Tensor, Tensor)> {
+        let t: Vec<usize> = (0..batch)
+            .map(|_| rng.below(self.cfg.ddim.num_train_steps))
+            .collect();
         let n = RolloutNoise::draw_on(batch, &self.cfg, rng, self.dtype, &self.device)?;
         Ok((t, n.obs, n.action))
     }
@@ -266,7 +335,8 @@ impl<C: LatentCodec> LatentWorldModel for Uwm<C> {
     /// for the trait; random crop / colour jitter of UWM's training transform are not applied).
     fn encode_condition(&self, obs_window: &Tensor, _train: bool) -> Result<Tensor> {
         let (b, x) = self.flatten_window(obs_window)?;
-        self.image_features(&self.transform(&x)?)?.reshape((b, self.cfg.cond_dim()))
+        self.image_features(&self.transform(&x)?)?
+            .reshape((b, self.cfg.cond_dim()))
     }
 
     /// UWM `sample_marginal_next_obs` with a fixed noise template: the action input is the
@@ -275,11 +345,17 @@ impl<C: LatentCodec> LatentWorldModel for Uwm<C> {
     fn imagine(&self, cond: &Tensor, noise: &RolloutNoise, train: bool) -> Result<Tensor> {
         let b = self.check_cond(cond)?;
         if noise.batch()? != b {
-            candle_core::bail!("rollout noise has batch {} but condition has {b}", noise.batch()?);
+            candle_core::bail!(
+                "rollout noise has batch {} but condition has {b}",
+                noise.batch()?
+            );
         }
         let [v, c, f, h, w] = self.cfg.latent_shape();
         if noise.obs.dims() != [b, v, c, f, h, w] {
-            candle_core::bail!("observation noise {:?} != (B, {v}, {c}, {f}, {h}, {w})", noise.obs.dims());
+            candle_core::bail!(
+                "observation noise {:?} != (B, {v}, {c}, {f}, {h}, {w})",
+                noise.obs.dims()
+            );
         }
         let cond = cond.to_dtype(self.dtype)?;
         let action_tok = self.net.embed_action(&noise.action.to_dtype(self.dtype)?)?;
@@ -308,7 +384,10 @@ impl<C: LatentCodec> LatentWorldModel for Uwm<C> {
             candle_core::bail!("latent must be (B, {v}, {c}, {f}, {h}, {w}), got {d:?}");
         }
         let b = d[0];
-        let z = latent.permute(vec![0, 1, 3, 2, 4, 5])?.contiguous()?.reshape((b * v * f, c, h, w))?;
+        let z = latent
+            .permute(vec![0, 1, 3, 2, 4, 5])?
+            .contiguous()?
+            .reshape((b * v * f, c, h, w))?;
         let img = self.codec.decode(&z)?;
         let (_, _, s1, s2) = img.dims4()?;
         img.reshape(vec![b, v, f, 3, s1, s2])

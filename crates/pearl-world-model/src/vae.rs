@@ -74,7 +74,10 @@ impl KlEncoder {
     fn new(cfg: &AutoEncoderKLConfig, vb: VarBuilder) -> Result<Self> {
         let ve = vb.pp("encoder");
         let ch = &cfg.block_out_channels;
-        let p1 = Conv2dConfig { padding: 1, ..Default::default() };
+        let p1 = Conv2dConfig {
+            padding: 1,
+            ..Default::default()
+        };
         let conv_in = candle_nn::conv2d(3, ch[0], 3, p1, ve.pp("conv_in"))?;
         let mut down = vec![];
         for (i, &out) in ch.iter().enumerate() {
@@ -87,9 +90,16 @@ impl KlEncoder {
                 downsample_padding: 0,
                 ..Default::default()
             };
-            down.push(DownEncoderBlock2D::new(ve.pp("down_blocks").pp(i.to_string()), cin, out, c)?);
+            down.push(DownEncoderBlock2D::new(
+                ve.pp("down_blocks").pp(i.to_string()),
+                cin,
+                out,
+                c,
+            )?);
         }
-        let last = *ch.last().ok_or_else(|| candle_core::Error::Msg("empty VAE widths".into()))?;
+        let last = *ch
+            .last()
+            .ok_or_else(|| candle_core::Error::Msg("empty VAE widths".into()))?;
         let mid_cfg = UNetMidBlock2DConfig {
             resnet_eps: 1e-6,
             output_scale_factor: 1.0,
@@ -98,11 +108,19 @@ impl KlEncoder {
             ..Default::default()
         };
         let mid = UNetMidBlock2D::new(ve.pp("mid_block"), last, None, mid_cfg)?;
-        let norm_out = candle_nn::group_norm(cfg.norm_num_groups, last, 1e-6, ve.pp("conv_norm_out"))?;
+        let norm_out =
+            candle_nn::group_norm(cfg.norm_num_groups, last, 1e-6, ve.pp("conv_norm_out"))?;
         let zc = 2 * cfg.latent_channels;
         let conv_out = candle_nn::conv2d(last, zc, 3, p1, ve.pp("conv_out"))?;
         let quant_conv = candle_nn::conv2d(zc, zc, 1, Default::default(), vb.pp("quant_conv"))?;
-        Ok(Self { conv_in, down, mid, norm_out, conv_out, quant_conv })
+        Ok(Self {
+            conv_in,
+            down,
+            mid,
+            norm_out,
+            conv_out,
+            quant_conv,
+        })
     }
 
     fn moments(&self, x: &Tensor) -> Result<Tensor> {
@@ -131,11 +149,19 @@ impl SdxlVae {
         let cfg = sdxl_vae_config();
         let encoder = KlEncoder::new(&cfg, vb.pp("vae"))?;
         let vae = AutoEncoderKL::new(vb.pp("vae"), 3, 3, cfg)?;
-        Ok(Self { encoder, vae, scaling_factor, shift, scale })
+        Ok(Self {
+            encoder,
+            vae,
+            scaling_factor,
+            shift,
+            scale,
+        })
     }
 
     fn normalise(&self, z: &Tensor) -> Result<Tensor> {
-        (z * self.scaling_factor)?.broadcast_sub(&self.shift)?.broadcast_div(&self.scale)
+        (z * self.scaling_factor)?
+            .broadcast_sub(&self.shift)?
+            .broadcast_div(&self.scale)
     }
 }
 
@@ -150,7 +176,10 @@ impl LatentCodec for SdxlVae {
         self.normalise(&reparameterise(&mean, &logvar, rng)?)
     }
     fn decode(&self, latent: &Tensor) -> Result<Tensor> {
-        let z = (latent.broadcast_mul(&self.scale)?.broadcast_add(&self.shift)? / self.scaling_factor)?;
+        let z = (latent
+            .broadcast_mul(&self.scale)?
+            .broadcast_add(&self.shift)?
+            / self.scaling_factor)?;
         to_unit(&self.vae.decode(&z)?)
     }
     fn latent_channels(&self) -> usize {
@@ -189,8 +218,15 @@ impl SmallVae {
     pub fn new(cfg: &SmallVaeConfig, vb: VarBuilder) -> Result<Self> {
         let w = &cfg.widths;
         let g = cfg.groups;
-        let p1 = Conv2dConfig { padding: 1, ..Default::default() };
-        let s2 = Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
+        let p1 = Conv2dConfig {
+            padding: 1,
+            ..Default::default()
+        };
+        let s2 = Conv2dConfig {
+            padding: 1,
+            stride: 2,
+            ..Default::default()
+        };
         let (ve, vd) = (vb.pp("encoder"), vb.pp("decoder"));
         let enc_in = candle_nn::conv2d(3, w[0], 3, p1, ve.pp("conv_in"))?;
         let mut enc_down = vec![];
@@ -215,7 +251,17 @@ impl SmallVae {
         }
         let dec_norm = candle_nn::group_norm(g, w[0], 1e-6, vd.pp("norm_out"))?;
         let dec_out = candle_nn::conv2d(w[0], 3, 3, p1, vd.pp("conv_out"))?;
-        Ok(Self { cfg: cfg.clone(), enc_in, enc_down, enc_norm, enc_out, dec_in, dec_up, dec_norm, dec_out })
+        Ok(Self {
+            cfg: cfg.clone(),
+            enc_in,
+            enc_down,
+            enc_norm,
+            enc_out,
+            dec_in,
+            dec_up,
+            dec_norm,
+            dec_out,
+        })
     }
 
     /// (mean, logvar) of the posterior for images in [0, 1].
@@ -246,7 +292,10 @@ impl SmallVae {
         let z = reparameterise(&mean, &logvar, rng)?;
         let target = ((images * 2.0)? - 1.0)?;
         let recon = (self.decode_raw(&z)? - target)?.sqr()?.mean_all()?;
-        let kl = ((mean.sqr()? + logvar.exp()?)? - 1.0)?.sub(&logvar)?.mean_all()?.affine(0.5, 0.0)?;
+        let kl = ((mean.sqr()? + logvar.exp()?)? - 1.0)?
+            .sub(&logvar)?
+            .mean_all()?
+            .affine(0.5, 0.0)?;
         let total = (&recon + (&kl * self.cfg.beta_kl)?)?;
         Ok(VaeLoss {
             recon: recon.to_dtype(DType::F64)?.to_scalar::<f64>()?,
@@ -293,16 +342,31 @@ mod tests {
         let lat = vae.encode(&img)?;
         assert_eq!(lat.dims(), &[1, 4, 2, 2]);
         // Same encoder weights, raw posterior mean: latent = mean * 0.13025 / 3.
-        let m = vae.encoder.moments(&((&img * 2.0)? - 1.0)?)?.narrow(1, 0, 4)?;
-        let d = (lat - (m * (0.13025 / 3.0))?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let m = vae
+            .encoder
+            .moments(&((&img * 2.0)? - 1.0)?)?
+            .narrow(1, 0, 4)?;
+        let d = (lat - (m * (0.13025 / 3.0))?)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
         assert!(d < 1e-6, "{d}");
         let a = vae.encode_sample(&img, &mut Rng::new(3))?;
         let b = vae.encode_sample(&img, &mut Rng::new(3))?;
-        assert_eq!((a - b)?.abs()?.max_all()?.to_scalar::<f32>()?, 0.0, "seeded sampling");
+        assert_eq!(
+            (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?,
+            0.0,
+            "seeded sampling"
+        );
         let out = vae.decode(&Tensor::zeros((1, 4, 2, 2), DType::F32, &dev)?)?;
         assert_eq!(out.dims(), &[1, 3, 16, 16]);
-        assert!(out.min_all()?.to_scalar::<f32>()? >= 0.0 && out.max_all()?.to_scalar::<f32>()? <= 1.0);
-        assert_eq!(store.frozen().iter().filter(|(k, _)| k == "scale").count(), 1);
+        assert!(
+            out.min_all()?.to_scalar::<f32>()? >= 0.0 && out.max_all()?.to_scalar::<f32>()? <= 1.0
+        );
+        assert_eq!(
+            store.frozen().iter().filter(|(k, _)| k == "scale").count(),
+            1
+        );
         Ok(())
     }
 }

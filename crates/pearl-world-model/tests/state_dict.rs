@@ -14,7 +14,10 @@ fn expected() -> BTreeMap<String, Vec<usize>> {
         .filter(|l| !l.starts_with('#') && !l.trim().is_empty())
         .map(|l| {
             let (k, s) = l.split_once(' ').expect("name shape");
-            let shape = s.split(',').map(|d| d.trim().parse::<usize>().expect("dim")).collect();
+            let shape = s
+                .split(',')
+                .map(|d| d.trim().parse::<usize>().expect("dim"))
+                .collect();
             (k.to_string(), shape)
         })
         .collect()
@@ -28,7 +31,10 @@ fn paper_parameter_names_equal_uwm_state_dict() -> anyhow::Result<()> {
     let want = expected();
     let missing: Vec<_> = want.keys().filter(|k| !ours.contains_key(*k)).collect();
     let extra: Vec<_> = ours.keys().filter(|k| !want.contains_key(*k)).collect();
-    assert!(missing.is_empty() && extra.is_empty(), "missing {missing:?}\nextra {extra:?}");
+    assert!(
+        missing.is_empty() && extra.is_empty(),
+        "missing {missing:?}\nextra {extra:?}"
+    );
     for (k, s) in &want {
         assert_eq!(&ours[k], s, "shape of {k}");
     }
@@ -51,10 +57,20 @@ fn small_preset_has_the_same_dit_layout() -> anyhow::Result<()> {
     let _m = Uwm::small(&cfg, rec.vb(DType::F32, &Device::Cpu))?;
     let s = rec.shapes();
     assert_eq!(s["noise_pred_net.pos_embed"], vec![1, 16, 128]);
-    assert_eq!(s["noise_pred_net.obs_patchifier.patch_encoder.weight"], vec![128, 4, 2, 4, 4]);
-    assert_eq!(s["noise_pred_net.blocks.1.adaLN_modulation.1.weight"], vec![6 * 128, 256 + 64]);
+    assert_eq!(
+        s["noise_pred_net.obs_patchifier.patch_encoder.weight"],
+        vec![128, 4, 2, 4, 4]
+    );
+    assert_eq!(
+        s["noise_pred_net.blocks.1.adaLN_modulation.1.weight"],
+        vec![6 * 128, 256 + 64]
+    );
     assert_eq!(s["obs_encoder.img_encoder.model.fc.weight"], vec![64, 128]);
     assert!(!s.contains_key("noise_pred_net.blocks.2.attn.qkv.weight"));
-    eprintln!("small preset: {} tensors, {} parameters", s.len(), rec.num_params());
+    eprintln!(
+        "small preset: {} tensors, {} parameters",
+        s.len(),
+        rec.num_params()
+    );
     Ok(())
 }

@@ -29,7 +29,10 @@ fn build(cfg: &UwmConfig, seed: u64, dtype: DType) -> anyhow::Result<(ParamStore
 }
 
 fn max_abs(t: &Tensor) -> anyhow::Result<f64> {
-    Ok(t.abs()?.max_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+    Ok(t.abs()?
+        .max_all()?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()?)
 }
 
 #[test]
@@ -42,22 +45,35 @@ fn rollout_is_deterministic_for_a_fixed_template_and_seed() -> anyhow::Result<()
     let a = m.imagine(&cond, &noise, false)?;
     assert_eq!(a.dims(), &[3, 2, 4, 2, 8, 8]);
     // Same weights seed, same template: bit-identical (also between train and eval paths).
-    let b = m2.imagine(&cond, &RolloutNoise::draw(3, &cfg, &mut Rng::new(5))?, false)?;
+    let b = m2.imagine(
+        &cond,
+        &RolloutNoise::draw(3, &cfg, &mut Rng::new(5))?,
+        false,
+    )?;
     assert_eq!(max_abs(&(&a - &b)?)?, 0.0);
     let c = m.imagine(&cond, &noise, true)?;
     assert!(max_abs(&(&a - &c)?)? < 1e-5);
     // The output depends on the condition and on the template, and x0 clipping holds.
     let other = m.imagine(&(cond.clone() + 0.5)?, &noise, false)?;
     assert!(max_abs(&(&a - &other)?)? > 1e-4);
-    let n2 = m.imagine(&cond, &RolloutNoise::draw(3, &cfg, &mut Rng::new(6))?, false)?;
+    let n2 = m.imagine(
+        &cond,
+        &RolloutNoise::draw(3, &cfg, &mut Rng::new(6))?,
+        false,
+    )?;
     assert!(max_abs(&(&a - &n2)?)? > 1e-4);
-    assert!(max_abs(&a)? <= 1.0 + 1e-6, "the last DDIM step returns the clipped x0");
+    assert!(
+        max_abs(&a)? <= 1.0 + 1e-6,
+        "the last DDIM step returns the clipped x0"
+    );
     // Action timestep 99 is selectable and changes the rollout.
     let t99 = m.imagine(&cond, &noise.clone().with_action_t(99), false)?;
     assert!(max_abs(&(&a - &t99)?)? > 0.0);
     // Bad inputs are errors, not panics.
     assert!(m.imagine(&cond.narrow(0, 0, 2)?, &noise, false).is_err());
-    assert!(m.imagine(&cond.narrow(1, 0, 10)?, &noise.select(&[0, 1, 2])?, false).is_err());
+    assert!(m
+        .imagine(&cond.narrow(1, 0, 10)?, &noise.select(&[0, 1, 2])?, false)
+        .is_err());
     Ok(())
 }
 
@@ -66,7 +82,8 @@ fn gradient_reaches_the_condition_through_ten_ddim_steps() -> anyhow::Result<()>
     let cfg = UwmConfig::small(4);
     let (store, m) = build(&cfg, 2, DType::F32)?;
     assert!(store.vars().is_empty(), "the world model is frozen");
-    let cond = Var::from_tensor(&Rng::new(3).randn((2, cfg.cond_dim()), DType::F32, &Device::Cpu)?)?;
+    let cond =
+        Var::from_tensor(&Rng::new(3).randn((2, cfg.cond_dim()), DType::F32, &Device::Cpu)?)?;
     let noise = RolloutNoise::draw(2, &cfg, &mut Rng::new(4))?;
     let out = m.imagine(cond.as_tensor(), &noise, true)?;
     let g = out.sqr()?.sum_all()?.backward()?;
@@ -82,10 +99,15 @@ fn gradient_reaches_the_condition_through_ten_ddim_steps() -> anyhow::Result<()>
 fn condition_gradient_matches_finite_differences_f64() -> anyhow::Result<()> {
     let cfg = tiny();
     let (_s, m) = build(&cfg, 7, DType::F64)?;
-    let cond = Var::from_tensor(&Rng::new(8).randn((1, cfg.cond_dim()), DType::F64, &Device::Cpu)?)?;
+    let cond =
+        Var::from_tensor(&Rng::new(8).randn((1, cfg.cond_dim()), DType::F64, &Device::Cpu)?)?;
     let noise = RolloutNoise::draw(1, &cfg, &mut Rng::new(9))?.to_dtype(DType::F64)?;
     let w = Rng::new(10).randn(vec![1, 2, 4, 2, 8, 8], DType::F64, &Device::Cpu)?;
-    let loss = || m.imagine(cond.as_tensor(), &noise, true)?.mul(&w)?.sum_all();
+    let loss = || {
+        m.imagine(cond.as_tensor(), &noise, true)?
+            .mul(&w)?
+            .sum_all()
+    };
     let c = check_var("cond", &cond, 6, 1e-5, &loss)?;
     assert!(c.analytic.iter().any(|a| a.abs() > 1e-8), "{c:?}");
     assert!(c.max_rel_err < 1e-4, "{c:?}");
@@ -104,7 +126,13 @@ fn video_only_loss_is_finite_and_trains_the_dit() -> anyhow::Result<()> {
     let (t, on, an) = m.draw_video_noise(b, &mut rng)?;
     assert!(t.iter().all(|&x| x < 100));
     let vars: Vec<Var> = store.vars().into_iter().map(|(_, v)| v).collect();
-    let mut opt = candle_nn::AdamW::new(vars, candle_nn::ParamsAdamW { lr: 3e-3, ..Default::default() })?;
+    let mut opt = candle_nn::AdamW::new(
+        vars,
+        candle_nn::ParamsAdamW {
+            lr: 3e-3,
+            ..Default::default()
+        },
+    )?;
     let l0 = m.loss_video_only(&cond, &target, &t, &on, &an, true)?;
     let first = l0.to_scalar::<f32>()?;
     assert!(first.is_finite());
@@ -116,14 +144,18 @@ fn video_only_loss_is_finite_and_trains_the_dit() -> anyhow::Result<()> {
         opt.backward_step(&l)?;
     }
     assert!(last < first, "{first} -> {last}");
-    assert!(m.loss_video_only(&cond, &target, &t[..2], &on, &an, true).is_err());
+    assert!(m
+        .loss_video_only(&cond, &target, &t[..2], &on, &an, true)
+        .is_err());
     Ok(())
 }
 
 #[test]
 fn small_vae_reconstruction_loss_decreases() -> anyhow::Result<()> {
     let cfg = UwmConfig::small(4);
-    let pearl_world_model::CodecConfig::Small(mut vc) = cfg.codec.clone() else { unreachable!() };
+    let pearl_world_model::CodecConfig::Small(mut vc) = cfg.codec.clone() else {
+        unreachable!()
+    };
     // Narrower than the preset (same 3 stride-2 stages) to keep the test short on 2 cores.
     vc.widths = vec![8, 16, 16, 16];
     let vc = &vc;
@@ -131,12 +163,22 @@ fn small_vae_reconstruction_loss_decreases() -> anyhow::Result<()> {
     let vae = SmallVae::new(vc, store.vb(DType::F32, &Device::Cpu))?;
     // Smooth synthetic images in [0, 1].
     let dev = Device::Cpu;
-    let yy = Tensor::arange(0f32, 64., &dev)?.reshape((1, 1, 64, 1))?.broadcast_as((2, 3, 64, 64))?;
-    let xx = Tensor::arange(0f32, 64., &dev)?.reshape((1, 1, 1, 64))?.broadcast_as((2, 3, 64, 64))?;
+    let yy = Tensor::arange(0f32, 64., &dev)?
+        .reshape((1, 1, 64, 1))?
+        .broadcast_as((2, 3, 64, 64))?;
+    let xx = Tensor::arange(0f32, 64., &dev)?
+        .reshape((1, 1, 1, 64))?
+        .broadcast_as((2, 3, 64, 64))?;
     let phase = Rng::new(2).rand((2, 3, 1, 1), 0.0, 6.0, DType::F32, &dev)?;
     let imgs = ((((yy * 0.1)? + (xx * 0.07)?)?.broadcast_add(&phase)?.sin()? * 0.4)? + 0.5)?;
     let vars: Vec<Var> = store.vars().into_iter().map(|(_, v)| v).collect();
-    let mut opt = candle_nn::AdamW::new(vars, candle_nn::ParamsAdamW { lr: 2e-3, ..Default::default() })?;
+    let mut opt = candle_nn::AdamW::new(
+        vars,
+        candle_nn::ParamsAdamW {
+            lr: 2e-3,
+            ..Default::default()
+        },
+    )?;
     let mut rng = Rng::new(7);
     let mut recon = vec![];
     for _ in 0..8 {
@@ -164,7 +206,14 @@ fn condition_window_decode_and_autoregressive_reconditioning() -> anyhow::Result
     let q6 = m.encode_condition(&obs.reshape(vec![2, 2, 2, 3, 64, 64])?, false)?;
     assert_eq!(max_abs(&(&q - &q6)?)?, 0.0);
     // Features are ordered (view, frame): swapping the frames of view 0 permutes chunks 0 and 1.
-    let swapped = Tensor::cat(&[obs.narrow(1, 1, 1)?, obs.narrow(1, 0, 1)?, obs.narrow(1, 2, 2)?], 1)?;
+    let swapped = Tensor::cat(
+        &[
+            obs.narrow(1, 1, 1)?,
+            obs.narrow(1, 0, 1)?,
+            obs.narrow(1, 2, 2)?,
+        ],
+        1,
+    )?;
     let qs = m.encode_condition(&swapped, false)?;
     assert!(max_abs(&(qs.narrow(1, 0, 64)? - q.narrow(1, 64, 64)?)?)? < 1e-5);
     assert!(m.encode_condition(&obs.narrow(1, 0, 3)?, false).is_err());
@@ -172,10 +221,17 @@ fn condition_window_decode_and_autoregressive_reconditioning() -> anyhow::Result
     let lat = m.imagine(&q, &m.rollout_noise(2, &mut Rng::new(2))?, false)?;
     let frames = m.decode_frames(&lat)?;
     assert_eq!(frames.dims(), &[2, 2, 2, 3, 64, 64]);
-    assert!(frames.min_all()?.to_scalar::<f32>()? >= 0.0 && frames.max_all()?.to_scalar::<f32>()? <= 1.0);
+    assert!(
+        frames.min_all()?.to_scalar::<f32>()? >= 0.0
+            && frames.max_all()?.to_scalar::<f32>()? <= 1.0
+    );
     let q2 = m.condition_from_future(&lat)?;
     assert_eq!(q2.dims(), &[2, m.cond_dim()]);
-    assert!(q2.flatten_all()?.to_vec1::<f32>()?.iter().all(|x| x.is_finite()));
+    assert!(q2
+        .flatten_all()?
+        .to_vec1::<f32>()?
+        .iter()
+        .all(|x| x.is_finite()));
     // Encoding frames gives latents of the rollout's shape.
     let z = m.encode_frames(&obs)?;
     assert_eq!(z.dims(), &[2, 2, 4, 2, 8, 8]);

@@ -85,7 +85,10 @@ impl PolicyRunner for Mock {
             assert_eq!(x.history.len(), P);
             assert_eq!(x.history[P - 1], x.state);
             for im in &x.images {
-                assert_eq!((im.height, im.width, im.data.len()), (IMG, IMG, IMG * IMG * 3));
+                assert_eq!(
+                    (im.height, im.width, im.data.len()),
+                    (IMG, IMG, IMG * IMG * 3)
+                );
             }
             out.push(
                 (0..H)
@@ -159,7 +162,10 @@ pub fn libero_obs(state: &[f64], prompt: &str, img: u8, wrist: u8) -> Vec<(Value
     vec![
         (s("observation/image"), image(224, img)),
         (s("observation/wrist_image"), image(224, wrist)),
-        (s("observation/state"), nd("<f8", &[state.len()], f64_bytes(state))),
+        (
+            s("observation/state"),
+            nd("<f8", &[state.len()], f64_bytes(state)),
+        ),
         (s("prompt"), s(prompt)),
     ]
 }
@@ -213,8 +219,7 @@ pub fn actions_of(reply: &Value) -> Vec<Vec<f32>> {
 
 // ---------- websocket client ----------
 
-pub type Ws =
-    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<TcpStream>>;
+pub type Ws = tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<TcpStream>>;
 
 /// Connects and returns the socket and the decoded metadata frame.
 pub async fn connect(addr: std::net::SocketAddr) -> (Ws, Value) {

@@ -1,0 +1,181 @@
+//! A Pearl checkpoint directory:
+//! - `config.json`: the `PearlConfig`;
+//! - `model.safetensors`: the trainable weights (LoRA adapters, PearlVLA modules);
+//! - `pearl.json`: the manifest: where the frozen parts come from (a pretrained backbone
+//!   safetensors file or the seed that initialised it; the world-model checkpoint), the step;
+//! - room for `dataset_statistics.json` and `tokenizer.json`, written by the trainer.
+//!
+//! Loading refuses a config that does not match and names any missing tensor.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+use pearl_nn::store::ParamStore;
+use serde::{Deserialize, Serialize};
+
+use crate::config::PearlConfig;
+use crate::params::trainable_sft;
+use crate::policy::PearlPolicy;
+
+pub const CONFIG_FILE: &str = "config.json";
+pub const WEIGHTS_FILE: &str = "model.safetensors";
+pub const MANIFEST_FILE: &str = "pearl.json";
+pub const STATS_FILE: &str = "dataset_statistics.json";
+pub const TOKENIZER_FILE: &str = "tokenizer.json";
+
+/// Where the frozen weights come from.
+#[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
+pub struct FrozenSources {
+    /// Pretrained backbone safetensors (OpenVLA names). `None`: initialised from `init_seed`.
+    pub backbone: Vec<PathBuf>,
+    /// World-model weights (`world_model.` names, VAE included). `None`: from `init_seed`.
+    pub world_model: Option<PathBuf>,
+    /// Seed of every parameter not loaded from a file.
+    pub init_seed: u64,
+}
+
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub format: String,
+    pub step: usize,
+    pub frozen: FrozenSources,
+}
+
+impl Manifest {
+    pub fn new(step: usize, frozen: FrozenSources) -> Self {
+        Self { format: "pearl-checkpoint-v1".into(), step, frozen }
+    }
+}
+
+/// Write `bytes` to `path` atomically (temporary file in the same directory, then rename).
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
+    let dir = path.parent().unwrap_or(Path::new("."));
+    std::fs::create_dir_all(dir)?;
+    let tmp = dir.join(format!(".{}.tmp", path.file_name().and_then(|n| n.to_str()).unwrap_or("file")));
+    std::fs::write(&tmp, bytes).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path).map_err(|e| anyhow::anyhow!("cannot move {} into place: {e}", path.display()))?;
+    Ok(())
+}
+
+/// Save tensors as safetensors, atomically.
+pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
+    let tmp = path.with_extension("safetensors.tmp");
+    candle_core::safetensors::save(tensors, &tmp).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
+
+/// Save the trainable weights, config and manifest of `store` into `dir`.
+pub fn save(dir: &Path, cfg: &PearlConfig, store: &ParamStore, manifest: &Manifest) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir)?;
+    save_tensors(&dir.join(WEIGHTS_FILE), &store.trainable_tensors())?;
+    write_atomic(&dir.join(CONFIG_FILE), cfg.to_json()?.as_bytes())?;
+    write_atomic(&dir.join(MANIFEST_FILE), serde_json::to_string_pretty(manifest)?.as_bytes())?;
+    Ok(())
+}
+
+pub fn read_config(dir: &Path) -> anyhow::Result<PearlConfig> {
+    let p = dir.join(CONFIG_FILE);
+    let s = std::fs::read_to_string(&p).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", p.display()))?;
+    PearlConfig::from_json(&s).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
+}
+
+pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
+    let p = dir.join(MANIFEST_FILE);
+    let s = std::fs::read_to_string(&p).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", p.display()))?;
+    serde_json::from_str(&s).map_err(|e| anyhow::anyhow!("{}: invalid manifest: {e}", p.display()))
+}
+
+/// The first path (`a.b.c`) where two JSON values differ.
+pub fn first_difference(a: &serde_json::Value, b: &serde_json::Value, path: &str) -> Option<String> {
+    use serde_json::Value::Object;
+    match (a, b) {
+        (Object(x), Object(y)) => {
+            let mut keys: Vec<&String> = x.keys().chain(y.keys()).collect();
+            keys.sort();
+            keys.dedup();
+            keys.into_iter().find_map(|k| {
+                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                match (x.get(k), y.get(k)) {
+                    (Some(u), Some(v)) => first_difference(u, v, &p),
+                    _ => Some(p),
+                }
+            })
+        }
+        _ if a != b => Some(if path.is_empty() { "<root>".into() } else { path.into() }),
+        _ => None,
+    }
+}
+
+/// Refuse a checkpoint whose config differs from `expected`, naming the first field.
+pub fn check_config(found: &PearlConfig, expected: &PearlConfig, source: &Path) -> anyhow::Result<()> {
+    let (a, b) = (serde_json::to_value(found)?, serde_json::to_value(expected)?);
+    if let Some(field) = first_difference(&a, &b, "") {
+        anyhow::bail!(
+            "checkpoint {} does not match the requested config: `{field}` differs ({} vs {})",
+            source.display(),
+            pointer(&a, &field),
+            pointer(&b, &field)
+        );
+    }
+    Ok(())
+}
+
+fn pointer(v: &serde_json::Value, dotted: &str) -> String {
+    let p = format!("/{}", dotted.replace('.', "/"));
+    v.pointer(&p).map(|x| x.to_string()).unwrap_or_else(|| "absent".into())
+}
+
+/// A loaded policy and the store holding its parameters.
+pub struct Loaded {
+    pub cfg: PearlConfig,
+    pub manifest: Manifest,
+    pub store: ParamStore,
+    pub policy: PearlPolicy,
+}
+
+/// Load a checkpoint directory. `trainable` selects the `Var`s (e.g. `trainable_rl`);
+/// `expected` (if given) must equal the stored config.
+pub fn load(
+    dir: &Path,
+    expected: Option<&PearlConfig>,
+    trainable: impl Fn(&str) -> bool + Send + Sync + 'static,
+    dtype: DType,
+    dev: &Device,
+) -> anyhow::Result<Loaded> {
+    let cfg = read_config(dir)?;
+    if let Some(e) = expected {
+        check_config(&cfg, e, dir)?;
+    }
+    let manifest = read_manifest(dir)?;
+    let store = ParamStore::new(manifest.frozen.init_seed, trainable);
+    for f in &manifest.frozen.backbone {
+        store.load_safetensors(f, "", dev)?;
+    }
+    if let Some(f) = &manifest.frozen.world_model {
+        store.load_safetensors(f, "", dev)?;
+    }
+    let weights = dir.join(WEIGHTS_FILE);
+    store.load_safetensors(&weights, "", dev)?;
+    let policy = PearlPolicy::new(&cfg, store.vb(dtype, dev))?;
+    let src = weights.display().to_string();
+    store.require_loaded(trainable_sft, &src)?;
+    if manifest.frozen.world_model.is_some() {
+        store.require_loaded(|n| n.starts_with("world_model."), "the world-model checkpoint")?;
+    }
+    Ok(Loaded { cfg, manifest, store, policy })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn differences_are_named() {
+        let a = serde_json::json!({"x": {"y": 1, "z": [1, 2]}});
+        let b = serde_json::json!({"x": {"y": 1, "z": [1, 3]}});
+        assert_eq!(first_difference(&a, &b, "").as_deref(), Some("x.z"));
+        assert_eq!(first_difference(&a, &a, ""), None);
+    }
+}
