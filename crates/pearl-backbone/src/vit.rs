@@ -305,7 +305,7 @@ impl VisionTower {
     /// `(N, 3, H, W)` normalised images -> `(N, gh * gw, D)` patch tokens of the second-to-last
     /// block (prefix tokens dropped, no final norm), as OpenVLA's `get_intermediate_layers`.
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
-        let mut h = self.embed(x)?;
+        let mut h = self.embed(&x.to_dtype(self.patch_w.dtype())?)?;
         for blk in &self.blocks {
             h = blk.forward_t(&h, train)?;
         }

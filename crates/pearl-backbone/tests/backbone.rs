@@ -249,3 +249,25 @@ fn load_refuses_a_missing_tensor_and_names_it() -> anyhow::Result<()> {
     assert!(err.contains("nope.safetensors"), "{err}");
     Ok(())
 }
+
+#[test]
+fn bf16_forward_runs_and_stays_close_to_f32() -> anyhow::Result<()> {
+    let cfg = PrismaticConfig::tiny();
+    let store = lora_store(12);
+    let m32 = PrismaticBackbone::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+    // Same names, same seeded values, cast to bf16 by a second store.
+    let s16 = lora_store(12);
+    let m16 = PrismaticBackbone::new(&cfg, s16.vb(DType::BF16, &Device::Cpu))?;
+    // f32 inputs are cast to the model dtype.
+    let x = inputs(&cfg, 2, 2, 3, 1, DType::F32)?;
+    let a = m32.forward_t(&x.images, &x.text, &[3, 1], &x.extra, false)?;
+    let b = m16.forward_t(&x.images, &x.text, &[3, 1], &x.extra, false)?;
+    assert_eq!(b.dtype(), DType::BF16);
+    let e = max_abs_diff(&a, &b)?;
+    let scale = a.abs()?.max_all()?.to_scalar::<f32>()? as f64;
+    assert!(
+        e.is_finite() && e < 0.1 * scale,
+        "bf16 vs f32: {e} (scale {scale})"
+    );
+    Ok(())
+}

@@ -17,6 +17,17 @@ enum Command {
     Info(cmd::info::InfoArgs),
     /// One policy forward on an observation (synthetic for smoke tests).
     Act(cmd::act::ActArgs),
+    /// Train the small preset's VAE on a dataset's frames.
+    TrainVae(cmd::train::TrainVaeArgs),
+    /// Action-free world-model training on a dataset's video.
+    TrainWm(cmd::train::TrainWmArgs),
+    /// Supervised PearlVLA training (paper Sec. 3.4).
+    Train(cmd::train::TrainArgs),
+    /// PNG training curves of a run directory.
+    Plot(cmd::plot::PlotArgs),
+    /// Datasets: statistics and contact sheets.
+    #[command(subcommand)]
+    Data(cmd::data::DataCmd),
 }
 
 fn main() {
@@ -24,6 +35,11 @@ fn main() {
     let result = match cli.command {
         Command::Info(a) => cmd::info::run(a),
         Command::Act(a) => cmd::act::run(a),
+        Command::TrainVae(a) => cmd::train::run_vae(a),
+        Command::TrainWm(a) => cmd::train::run_wm(a),
+        Command::Train(a) => cmd::train::run_sft(a),
+        Command::Plot(a) => cmd::plot::run(a),
+        Command::Data(c) => cmd::data::run(c),
     };
     if let Err(e) = result {
         eprintln!("error: {e:#}");

@@ -464,9 +464,12 @@ impl LeRobotDataset {
         }
         let feat = self.feature(key)?;
         let (h, w, _) = feat.hwc()?;
-        let e = &self.episodes[episode_pos];
-        let span = &e.videos[key];
         let path = self.video_path(key, episode_pos)?;
+        let e = &self.episodes[episode_pos];
+        let span = e
+            .videos
+            .get(key)
+            .with_context(|| format!("episode {} has no video `{key}`", e.episode_index))?;
         let frames = Arc::new(super::video::decode_frames(
             &path,
             span.from_timestamp,

@@ -77,3 +77,54 @@ fn missing_or_corrupt_video_names_the_file() {
     assert!(ds.image("observation.images.nope", 0).is_err());
     assert!(ds.image("observation.images.image", 1000).is_err());
 }
+
+#[test]
+fn corrupt_png_bytes_name_the_file_and_frame() {
+    use arrow::array::{Array, ArrayRef, BinaryArray, StringArray, StructArray};
+    use arrow::datatypes::{DataType, Field};
+    use arrow::record_batch::RecordBatch;
+    use std::sync::Arc;
+
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    common::write_synthetic(&root, &[3, 2], 8, false, 4, 1000, 5);
+    let path = root.join("data/chunk-000/file-000.parquet");
+    let file = std::fs::File::open(&path).unwrap();
+    let reader = parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder::try_new(file)
+        .unwrap()
+        .build()
+        .unwrap();
+    let batches: Vec<RecordBatch> = reader.map(|b| b.unwrap()).collect();
+    let b = &batches[0];
+    let schema = b.schema();
+    let idx = schema.index_of("observation.images.image").unwrap();
+    let n = b.num_rows();
+    let garbage: Vec<&[u8]> = (0..n).map(|_| b"\x89PNG garbage".as_slice()).collect();
+    let st = StructArray::from(vec![
+        (
+            Arc::new(Field::new("bytes", DataType::Binary, true)),
+            Arc::new(BinaryArray::from(garbage)) as ArrayRef,
+        ),
+        (
+            Arc::new(Field::new("path", DataType::Utf8, true)),
+            Arc::new(StringArray::from(vec!["x.png"; n])) as ArrayRef,
+        ),
+    ]);
+    let mut cols: Vec<ArrayRef> = b.columns().to_vec();
+    assert_eq!(cols[idx].data_type(), st.data_type());
+    cols[idx] = Arc::new(st);
+    let nb = RecordBatch::try_new(schema.clone(), cols).unwrap();
+    let out = std::fs::File::create(&path).unwrap();
+    let mut w = parquet::arrow::ArrowWriter::try_new(out, schema, None).unwrap();
+    w.write(&nb).unwrap();
+    w.close().unwrap();
+
+    let ds = LeRobotDataset::open(&root).unwrap();
+    let e = format!("{:#}", ds.image("observation.images.image", 2).unwrap_err());
+    assert!(
+        e.contains("file-000.parquet") && e.contains("frame 2"),
+        "{e}"
+    );
+    // The other camera still decodes.
+    assert!(ds.image("observation.images.wrist_image", 2).is_ok());
+}

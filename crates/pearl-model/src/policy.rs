@@ -165,3 +165,23 @@ impl PearlPolicy {
         self.refine.composer.beta().device().clone()
     }
 }
+
+impl PolicyInput {
+    /// Build from per-row prompt ids as a tokenizer returns them: a leading `bos_id` is dropped
+    /// (the backbone inserts its own `[BOS]` at position 0), rows are right-padded with `pad_id`.
+    pub fn from_prompt_rows(images: Tensor, proprio: Tensor, rows: &[Vec<u32>], bos_id: u32, pad_id: u32) -> Result<Self> {
+        let rows: Vec<&[u32]> = rows
+            .iter()
+            .map(|r| if r.first() == Some(&bos_id) { &r[1..] } else { &r[..] })
+            .collect();
+        let l = rows.iter().map(|r| r.len()).max().unwrap_or(0).max(1);
+        let mut ids = Vec::with_capacity(rows.len() * l);
+        for r in &rows {
+            ids.extend_from_slice(r);
+            ids.extend(std::iter::repeat_n(pad_id, l - r.len()));
+        }
+        let text_len = rows.iter().map(|r| r.len()).collect();
+        let text_ids = Tensor::from_vec(ids, (rows.len(), l), images.device())?;
+        Ok(Self { images, proprio, text_ids, text_len })
+    }
+}

@@ -2,8 +2,10 @@
 //! [`RewardScorer`] where Robometer-4B is not available (ANCHORS §7).
 //!
 //! Architecture (weights named via `vb.pp`):
-//! - `frame_encoder.conv{i}`: stride-2 3x3 convs + SiLU over each frame (resized to
-//!   `image_size`), flattened (keeps *where* things are) -> `frame_encoder.proj` -> `dim`;
+//! - `frame_encoder.conv{i}`: 2x2 stride-2 convs + SiLU over each frame (resized to
+//!   `image_size`; weights in PyTorch `Conv2d` layout `(out, in, 2, 2)`, computed as
+//!   patchify + matmul so the backward pass is cheap on CPU), flattened (keeps *where* things
+//!   are) -> `frame_encoder.proj` -> `dim`;
 //! - `text.film`: a hashed bag of words of the instruction (`text_buckets`, L2-normalised)
 //!   -> FiLM `(1 + gamma) * x + beta` on every frame token;
 //! - sinusoidal frame-index embedding, `temporal.{i}` causal pre-LN transformer blocks over the
@@ -19,7 +21,7 @@
 //! and [`LearnedScorer::train_step`] are the pieces it calls.
 
 use candle_core::{DType, Device, Module, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, Optimizer, VarBuilder};
+use candle_nn::{Init, Optimizer, VarBuilder};
 use pearl_nn::linear::Linear;
 use pearl_nn::norm::LayerNorm;
 use pearl_nn::transformer::EncoderBlock;
@@ -33,7 +35,8 @@ use crate::reward::{FrameRgb, FrameScores, RewardScorer};
 pub struct LearnedScorerConfig {
     /// Frames are resized (nearest neighbour) to `image_size x image_size`.
     pub image_size: usize,
-    /// Output channels of each stride-2 conv.
+    /// Output channels of each 2x2 stride-2 conv (`image_size` must be divisible by
+    /// `2^channels.len()`).
     pub channels: Vec<usize>,
     pub dim: usize,
     pub heads: usize,
@@ -78,13 +81,19 @@ impl LearnedScorerConfig {
     }
 
     fn spatial_out(&self) -> usize {
-        // k = 3, stride 2, padding 1: out = (in - 1) / 2 + 1.
-        self.channels.iter().fold(self.image_size, |s, _| (s.saturating_sub(1)) / 2 + 1)
+        self.image_size >> self.channels.len()
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
         if self.image_size == 0 || self.channels.is_empty() || self.dim == 0 || self.text_buckets == 0 {
             anyhow::bail!("LearnedScorerConfig: image_size, channels, dim and text_buckets must be non-empty");
+        }
+        if self.channels.len() >= usize::BITS as usize || self.image_size % (1 << self.channels.len()) != 0 {
+            anyhow::bail!(
+                "LearnedScorerConfig: image_size {} must be divisible by 2^{} (one halving per conv)",
+                self.image_size,
+                self.channels.len()
+            );
         }
         if self.heads == 0 || self.dim % self.heads != 0 || self.dim % 2 != 0 {
             anyhow::bail!("LearnedScorerConfig: dim {} must be even and divisible by heads {}", self.dim, self.heads);
@@ -127,6 +136,41 @@ pub fn frame_pixels(f: &FrameRgb, s: usize) -> anyhow::Result<Vec<f32>> {
     Ok(out)
 }
 
+/// A `k x k`, stride-`k` convolution on channels-last `(N, H, W, C)` maps: patchify (reshape +
+/// permute) and one matmul. Weight `(out, in, k, k)` (PyTorch `Conv2d` layout), bias `(out,)`.
+#[derive(Clone, Debug)]
+struct PatchConv {
+    weight: Tensor,
+    bias: Tensor,
+    k: usize,
+}
+
+impl PatchConv {
+    fn new(c_in: usize, c_out: usize, k: usize, vb: VarBuilder) -> candle_core::Result<Self> {
+        let weight = vb.get_with_hints((c_out, c_in, k, k), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+        let bound = 1.0 / ((c_in * k * k) as f64).sqrt();
+        let bias = vb.get_with_hints(c_out, "bias", Init::Uniform { lo: -bound, up: bound })?;
+        Ok(Self { weight, bias, k })
+    }
+
+    fn forward(&self, x: &Tensor) -> candle_core::Result<Tensor> {
+        let (n, h, w, c) = x.dims4()?;
+        let k = self.k;
+        let (ho, wo) = (h / k, w / k);
+        let patches = x
+            .reshape((n, ho, k, wo, k, c))?
+            .permute((0, 1, 3, 2, 4, 5))?
+            .contiguous()?
+            .reshape((n * ho * wo, k * k * c))?;
+        let c_out = self.weight.dim(0)?;
+        // (out, in, kh, kw) -> (out, kh, kw, in) to match the patch layout.
+        let w2 = self.weight.permute((0, 2, 3, 1))?.contiguous()?.reshape((c_out, k * k * c))?;
+        pearl_nn::linear::matmul_t(&patches, &w2)?
+            .broadcast_add(&self.bias)?
+            .reshape((n, ho, wo, c_out))
+    }
+}
+
 /// Training targets per frame.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct LabelledSequence {
@@ -160,7 +204,7 @@ pub struct ScorerLoss {
 #[derive(Clone, Debug)]
 pub struct LearnedScorer {
     cfg: LearnedScorerConfig,
-    convs: Vec<Conv2d>,
+    convs: Vec<PatchConv>,
     frame_proj: Linear,
     text_film: Linear,
     blocks: Vec<EncoderBlock>,
@@ -190,9 +234,8 @@ impl LearnedScorer {
         cfg.validate()?;
         let mut convs = vec![];
         let mut c_in = 3;
-        let conv_cfg = Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
         for (i, &c) in cfg.channels.iter().enumerate() {
-            convs.push(candle_nn::conv2d(c_in, c, 3, conv_cfg, vb.pp(format!("frame_encoder.conv{i}")))?);
+            convs.push(PatchConv::new(c_in, c, 2, vb.pp(format!("frame_encoder.conv{i}")))?);
             c_in = c;
         }
         let s = cfg.spatial_out();
@@ -230,7 +273,7 @@ impl LearnedScorer {
             anyhow::bail!("LearnedScorer: text must be ({b}, {}), got {:?}", self.cfg.text_buckets, text.dims());
         }
         let dim = self.cfg.dim;
-        let mut x = frames.reshape((b * t, c, h, w))?;
+        let mut x = frames.reshape((b * t, c, h, w))?.permute((0, 2, 3, 1))?.contiguous()?;
         for conv in &self.convs {
             x = conv.forward(&x)?.silu()?;
         }

@@ -56,10 +56,21 @@ fn training_cuts_the_loss_and_ranks_forward_above_reversed() -> anyhow::Result<(
 
     let eval = model.batch(&sample_batch(&held, 128, &cfg, &mut Rng::new(99))?)?;
     let before = model.batch_loss(&eval)?;
-    for _ in 0..300 {
+    let (mut tb, mut tf, mut tt) = (0.0, 0.0, 0.0);
+    let steps: usize = std::env::var("PEARL_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(300);
+    for step in 0..steps {
+        if step % 100 == 0 { let l = model.batch_loss(&eval)?; eprintln!("step {step}: {:.4} {:.4}", l.progress_mse, l.success_bce); }
+        let a = std::time::Instant::now();
         let b = model.batch(&sample_batch(&train, 32, &cfg, &mut rng)?)?;
-        model.train_step(&mut opt, &b)?;
+        tb += a.elapsed().as_secs_f64();
+        let a = std::time::Instant::now();
+        let l = model.batch_loss(&b)?;
+        tf += a.elapsed().as_secs_f64();
+        let a = std::time::Instant::now();
+        opt.backward_step(&l.total)?;
+        tt += a.elapsed().as_secs_f64();
     }
+    eprintln!("batch {tb:.2}s fwd {tf:.2}s bwd+step {tt:.2}s");
     let after = model.batch_loss(&eval)?;
     let (lb, la) = (before.total.to_scalar::<f32>()?, after.total.to_scalar::<f32>()?);
     eprintln!(

@@ -45,6 +45,8 @@ pub struct Stats {
     pub ws_connections: AtomicU64,
     pub ws_active: AtomicU64,
     pub http_connections: AtomicU64,
+    /// `POST /act` requests being handled now.
+    pub http_inflight: AtomicU64,
     pub infer_ms_total_micros: AtomicU64,
 }
 
@@ -165,7 +167,9 @@ async fn run(
         let mut jobs = vec![first];
         let deadline = tokio::time::Instant::now() + batch_wait;
         while jobs.len() < max_batch {
-            // Take whatever is already queued without waiting, then wait until the deadline.
+            // Take whatever is already queued without waiting, then wait until the deadline,
+            // unless every client that could still send is already in the batch (a websocket
+            // has at most one request outstanding): a lone client pays no batching delay.
             match rx.try_recv() {
                 Ok(j) => {
                     jobs.push(j);
@@ -173,6 +177,11 @@ async fn run(
                 }
                 Err(mpsc::error::TryRecvError::Disconnected) => break,
                 Err(mpsc::error::TryRecvError::Empty) => {}
+            }
+            let could_send = stats.ws_active.load(Ordering::Relaxed)
+                + stats.http_inflight.load(Ordering::Relaxed);
+            if jobs.len() as u64 >= could_send {
+                break;
             }
             match tokio::time::timeout_at(deadline, rx.recv()).await {
                 Ok(Some(j)) => jobs.push(j),

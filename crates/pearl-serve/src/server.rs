@@ -227,9 +227,8 @@ async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
 
 async fn ws_session(mut socket: WebSocket, st: Arc<AppState>) {
     st.stats.ws_connections.fetch_add(1, Ordering::Relaxed);
-    st.stats.ws_active.fetch_add(1, Ordering::Relaxed);
+    let _active = WsActive::new(&st.stats);
     ws_loop(&mut socket, &st).await;
-    st.stats.ws_active.fetch_sub(1, Ordering::Relaxed);
 }
 
 async fn ws_loop(socket: &mut WebSocket, st: &AppState) {
@@ -401,9 +400,42 @@ async fn read_body(st: &AppState, req: Request<Body>) -> Result<Bytes, ServeErro
 
 /// OpenVLA-OFT `POST /act`.
 async fn act_route(State(st): State<Arc<AppState>>, req: Request<Body>) -> Response {
+    let _inflight = Inflight::new(&st.stats);
     match act(&st, req).await {
         Ok(r) => r,
         Err(e) => serve_error(&st, &e),
+    }
+}
+
+/// Counts an open websocket session (also when its task is dropped midway).
+struct WsActive<'a>(&'a Stats);
+
+impl<'a> WsActive<'a> {
+    fn new(s: &'a Stats) -> Self {
+        s.ws_active.fetch_add(1, Ordering::Relaxed);
+        Self(s)
+    }
+}
+
+impl Drop for WsActive<'_> {
+    fn drop(&mut self) {
+        self.0.ws_active.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// Counts a `POST /act` in flight, also when the request future is dropped midway.
+struct Inflight<'a>(&'a Stats);
+
+impl<'a> Inflight<'a> {
+    fn new(s: &'a Stats) -> Self {
+        s.http_inflight.fetch_add(1, Ordering::Relaxed);
+        Self(s)
+    }
+}
+
+impl Drop for Inflight<'_> {
+    fn drop(&mut self) {
+        self.0.http_inflight.fetch_sub(1, Ordering::Relaxed);
     }
 }
 

@@ -3,9 +3,11 @@
 //! `pearl_nn::optim` (re-exported here).
 
 pub mod checkpoint_io;
+pub mod imagery;
 pub mod losses;
 pub mod metrics;
 pub mod plot;
 pub mod progress;
+pub mod stages;
 
 pub use pearl_nn::optim::{clip_coef, clip_grad_norm, grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup};

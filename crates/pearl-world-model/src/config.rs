@@ -229,7 +229,7 @@ impl UwmConfig {
         if pf == 0 || ph == 0 || pw == 0 {
             anyhow::bail!("patch {:?} has a zero extent", self.patch);
         }
-        if self.num_frames % pf != 0 || hw % ph != 0 || hw % pw != 0 {
+        if !self.num_frames.is_multiple_of(pf) || !hw.is_multiple_of(ph) || !hw.is_multiple_of(pw) {
             anyhow::bail!(
                 "latent (frames {}, {hw} x {hw}) is not divisible by patch {:?}",
                 self.num_frames,
@@ -237,7 +237,7 @@ impl UwmConfig {
             );
         }
         let net = self.obs_encoder.network_size();
-        if net % self.codec.downsample() != 0 {
+        if !net.is_multiple_of(self.codec.downsample()) {
             anyhow::bail!(
                 "image side {net} is not divisible by the codec's downsampling {}",
                 self.codec.downsample()
@@ -250,7 +250,11 @@ impl UwmConfig {
                     c.image_size
                 );
             }
-            if c.widths.is_empty() || c.widths.iter().any(|w| c.groups == 0 || w % c.groups != 0) {
+            if c.widths.is_empty()
+                || c.widths
+                    .iter()
+                    .any(|w| c.groups == 0 || !w.is_multiple_of(c.groups))
+            {
                 anyhow::bail!(
                     "codec widths {:?} must be non-empty multiples of groups {}",
                     c.widths,
@@ -258,14 +262,14 @@ impl UwmConfig {
                 );
             }
         }
-        if self.embed_dim % self.num_heads != 0 {
+        if !self.embed_dim.is_multiple_of(self.num_heads) {
             anyhow::bail!(
                 "embed_dim {} not divisible by num_heads {}",
                 self.embed_dim,
                 self.num_heads
             );
         }
-        if self.timestep_embed_dim < 4 || self.timestep_embed_dim % 2 != 0 {
+        if self.timestep_embed_dim < 4 || !self.timestep_embed_dim.is_multiple_of(2) {
             anyhow::bail!(
                 "timestep_embed_dim {} must be even and >= 4",
                 self.timestep_embed_dim
@@ -279,7 +283,7 @@ impl UwmConfig {
             || oe
                 .widths
                 .iter()
-                .any(|w| *w < oe.group_size || w % (w / oe.group_size) != 0)
+                .any(|w| *w < oe.group_size || !w.is_multiple_of(w / oe.group_size))
         {
             anyhow::bail!(
                 "obs_encoder widths {:?} incompatible with group_size {}",

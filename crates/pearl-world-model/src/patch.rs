@@ -11,7 +11,13 @@ pub fn patchify(latent: &Tensor, patch: [usize; 3]) -> Result<Tensor> {
     }
     let (b, v, c, f, h, w) = (dims[0], dims[1], dims[2], dims[3], dims[4], dims[5]);
     let [pf, ph, pw] = patch;
-    if pf == 0 || ph == 0 || pw == 0 || f % pf != 0 || h % ph != 0 || w % pw != 0 {
+    if pf == 0
+        || ph == 0
+        || pw == 0
+        || !f.is_multiple_of(pf)
+        || !h.is_multiple_of(ph)
+        || !w.is_multiple_of(pw)
+    {
         candle_core::bail!("latent {dims:?} is not divisible by patch {patch:?}");
     }
     let (t, hh, ww) = (f / pf, h / ph, w / pw);
@@ -29,7 +35,13 @@ pub fn unpatchify(tokens: &Tensor, latent_shape: [usize; 5], patch: [usize; 3]) 
     let (b, n, p) = tokens.dims3()?;
     let [v, c, f, h, w] = latent_shape;
     let [pf, ph, pw] = patch;
-    if pf == 0 || ph == 0 || pw == 0 || f % pf != 0 || h % ph != 0 || w % pw != 0 {
+    if pf == 0
+        || ph == 0
+        || pw == 0
+        || !f.is_multiple_of(pf)
+        || !h.is_multiple_of(ph)
+        || !w.is_multiple_of(pw)
+    {
         candle_core::bail!("latent {latent_shape:?} is not divisible by patch {patch:?}");
     }
     let (t, hh, ww) = (f / pf, h / ph, w / pw);

@@ -207,6 +207,7 @@ mod tests {
     use pearl_nn::rng::Rng;
 
     #[test]
+    #[allow(clippy::needless_range_loop)]
     fn max_pool_matches_reference_loop() -> anyhow::Result<()> {
         let dev = Device::Cpu;
         for (h, w) in [(8usize, 8usize), (7, 5)] {

@@ -1,2 +1,5 @@
 pub mod act;
+pub mod data;
 pub mod info;
+pub mod plot;
+pub mod train;

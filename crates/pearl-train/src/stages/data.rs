@@ -1,0 +1,118 @@
+//! Data set-up shared by the stages: dataset, normalisers, tokenizer, episode split, loaders.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::Context;
+use pearl_data::augment::AugmentConfig;
+use pearl_data::loader::{rows_of_episodes, split_episodes, Loader, LoaderConfig};
+use pearl_data::sample::{ImageMode, SampleBuilder, SampleSpec};
+use pearl_data::stats::BoundsQ99;
+use pearl_data::tokenize::{build_word_level, openvla_prompt, PromptTokenizer};
+use pearl_data::LeRobotDataset;
+use pearl_model::checkpoint::{STATS_FILE, TOKENIZER_FILE};
+use pearl_model::PearlConfig;
+
+use super::StageArgs;
+
+pub struct DataSetup {
+    pub ds: Arc<LeRobotDataset>,
+    pub spec: SampleSpec,
+    pub proprio_norm: BoundsQ99,
+    pub action_norm: BoundsQ99,
+    pub tokenizer: Arc<PromptTokenizer>,
+    pub train_rows: Vec<usize>,
+    pub val_rows: Vec<usize>,
+    /// The preset with action/state dims, vocabulary and BOS id taken from the data.
+    pub cfg: PearlConfig,
+    /// The tokenizer's BOS id (dropped from prompts: the backbone inserts BOS itself).
+    pub bos_id: u32,
+    pub pad_id: u32,
+}
+
+/// Open the dataset, size the config to it, build (small preset) or load the tokenizer, and
+/// write `dataset_statistics.json` + `tokenizer.json` into `artifacts_dir`.
+pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup> {
+    let ds = Arc::new(LeRobotDataset::open(&args.dataset).with_context(|| format!("opening dataset {}", args.dataset.display()))?);
+    let base = PearlConfig::preset(&args.preset)?;
+    let spec = SampleSpec {
+        image_size: base.image_size,
+        cameras: base.cameras.clone(),
+        history: base.proprio.history,
+        horizon: base.action_head.horizon,
+        teacher_frames: base.world_model.num_frames,
+        future_frames: base.world_model.num_frames,
+        ..SampleSpec::default()
+    };
+    let (proprio_norm, action_norm) = pearl_data::normalizers(&ds, &spec, None)?;
+    std::fs::create_dir_all(artifacts_dir)?;
+    let stats = pearl_data::oft_statistics_json(&ds, "pearl", &spec.action_key, &spec.state_key, None)?;
+    std::fs::write(artifacts_dir.join(STATS_FILE), serde_json::to_string_pretty(&stats)?)?;
+    let tok_path = artifacts_dir.join(TOKENIZER_FILE);
+    let tokenizer = if base.preset == "small" {
+        build_word_level(ds.tasks(), &openvla_prompt("{instruction}"), &tok_path)?;
+        PromptTokenizer::word_level(&tok_path)?
+    } else {
+        let src = args.dataset.join(TOKENIZER_FILE);
+        let t = PromptTokenizer::openvla(&src).with_context(|| {
+            format!("the openvla-7b preset needs LLaMA-2's tokenizer.json at {}", src.display())
+        })?;
+        std::fs::copy(&src, &tok_path)?;
+        t
+    };
+    let mut cfg = base.with_dims(action_norm.dim(), proprio_norm.dim());
+    if cfg.preset == "small" {
+        cfg = cfg.with_vocab(tokenizer.vocab_size());
+    }
+    let bos_id = ["[BOS]", "<s>"]
+        .iter()
+        .find_map(|t| tokenizer.inner().token_to_id(t))
+        .unwrap_or(cfg.backbone.llm.bos_token_id);
+    cfg.backbone.llm.bos_token_id = bos_id;
+    let pad_id = tokenizer.pad_id();
+    let (train_eps, val_eps) = split_episodes(ds.num_episodes(), args.val_fraction, args.seed);
+    let train_rows = rows_of_episodes(&ds, &train_eps);
+    let val_rows = rows_of_episodes(&ds, &val_eps);
+    Ok(DataSetup { ds, spec, proprio_norm, action_norm, tokenizer: Arc::new(tokenizer), train_rows, val_rows, cfg, bos_id, pad_id })
+}
+
+impl DataSetup {
+    pub fn builder(&self, mode: ImageMode) -> anyhow::Result<SampleBuilder> {
+        SampleBuilder::new(
+            self.ds.clone(),
+            self.spec.clone(),
+            self.proprio_norm.clone(),
+            self.action_norm.clone(),
+            Some(self.tokenizer.clone()),
+            mode,
+        )
+    }
+
+    /// The training loader positioned at `start_step` (batches are a function of the step, so a
+    /// resumed run sees the same data).
+    pub fn train_loader(&self, args: &StageArgs, batch: usize, start_step: u64) -> anyhow::Result<Loader> {
+        let cfg = LoaderConfig {
+            batch_size: batch,
+            workers: args.workers,
+            prefetch: 4,
+            seed: args.seed,
+            steps: Some(args.steps.saturating_sub(start_step)),
+            start_step,
+        };
+        Loader::new(self.builder(ImageMode::Train(AugmentConfig::default()))?, self.train_rows.clone(), cfg)
+    }
+
+    /// A fixed set of validation batches (evaluation preprocessing).
+    pub fn val_batches(&self, args: &StageArgs, batch: usize) -> anyhow::Result<Vec<pearl_data::loader::Batch>> {
+        if self.val_rows.is_empty() || args.val_batches == 0 {
+            return Ok(vec![]);
+        }
+        let b = self.builder(ImageMode::Eval)?;
+        let mut out = vec![];
+        for i in 0..args.val_batches {
+            let rows: Vec<usize> = (0..batch).map(|j| self.val_rows[(i * batch + j * 7919) % self.val_rows.len()]).collect();
+            out.push(pearl_data::loader::build_batch(&b, i as u64, &rows, args.seed ^ 0x5eed)?);
+        }
+        Ok(out)
+    }
+}

@@ -1,0 +1,200 @@
+//! The optimisation loop shared by every stage: AdamW with warm-up + cosine schedule and
+//! global-norm clipping, JSON-lines metrics, validation, atomic checkpoints and exact resume.
+//!
+//! Resume is exact because nothing depends on hidden state: a step's batch is a function of
+//! (seed, step) (the loader seeks), a step's noise comes from `Rng::derive(seed, "step/n")`, and
+//! the checkpoint holds the weights, AdamW's moments and the step.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use candle_core::Tensor;
+use pearl_data::BatchTensors;
+use pearl_nn::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
+use pearl_nn::rng::Rng;
+use pearl_nn::store::ParamStore;
+use serde::{Deserialize, Serialize};
+
+use super::data::DataSetup;
+use super::StageArgs;
+use crate::metrics::MetricsWriter;
+use crate::progress::TrainProgress;
+
+pub const CHECKPOINT_DIR: &str = "checkpoint";
+const OPTIMIZER_FILE: &str = "optimizer.safetensors";
+const TRAINER_STATE_FILE: &str = "trainer_state.json";
+
+/// A training stage: its loss, validation loss and how it saves itself.
+pub trait Stage {
+    fn name(&self) -> &'static str;
+    fn store(&self) -> &ParamStore;
+    /// File (inside a checkpoint directory) holding the trainable weights.
+    fn weights_file(&self) -> &'static str;
+    /// Loss to minimise at optimizer step `step` (0-based) and named terms to log.
+    fn loss(&self, batch: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<(Tensor, Vec<(String, f64)>)>;
+    /// Validation loss (no gradient needed).
+    fn val_loss(&self, batch: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64>;
+    /// Write weights and artifacts into the fresh directory `dir`.
+    fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()>;
+}
+
+/// Bookkeeping stored next to the weights.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct TrainerState {
+    pub stage: String,
+    pub step: u64,
+    pub total_steps: u64,
+    pub seed: u64,
+    /// How randomness is drawn; there is no stream position to restore.
+    pub rng: String,
+    pub batch_size: usize,
+}
+
+pub struct Optimisation {
+    pub adamw: AdamWConfig,
+    pub schedule: LrSchedule,
+    pub grad_clip: f64,
+    pub batch_size: usize,
+}
+
+/// Where a run keeps its latest checkpoint.
+pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join(CHECKPOINT_DIR)
+}
+
+fn step_rng(seed: u64, step: u64) -> Rng {
+    Rng::derive(seed, &format!("step/{step}"))
+}
+
+/// Save into `run_dir/checkpoint` atomically: write a sibling temp dir, then swap it in.
+fn save_checkpoint(stage: &dyn Stage, opt: &AdamW, state: &TrainerState, run_dir: &Path) -> anyhow::Result<()> {
+    let tmp = run_dir.join(format!(".{CHECKPOINT_DIR}.tmp"));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp)?;
+    }
+    std::fs::create_dir_all(&tmp)?;
+    stage.save(&tmp, state.step)?;
+    candle_core::safetensors::save(&opt.state()?, tmp.join(OPTIMIZER_FILE))?;
+    std::fs::write(tmp.join(TRAINER_STATE_FILE), serde_json::to_string_pretty(state)?)?;
+    let dst = checkpoint_dir(run_dir);
+    let old = run_dir.join(format!(".{CHECKPOINT_DIR}.old"));
+    if dst.exists() {
+        if old.exists() {
+            std::fs::remove_dir_all(&old)?;
+        }
+        std::fs::rename(&dst, &old)?;
+    }
+    std::fs::rename(&tmp, &dst)?;
+    if old.exists() {
+        std::fs::remove_dir_all(&old)?;
+    }
+    Ok(())
+}
+
+/// Load weights and optimizer state from `run_dir/checkpoint`; returns the step to continue at.
+fn resume(stage: &dyn Stage, opt: &mut AdamW, run_dir: &Path) -> anyhow::Result<u64> {
+    let dir = checkpoint_dir(run_dir);
+    let st_path = dir.join(TRAINER_STATE_FILE);
+    let st: TrainerState = serde_json::from_str(
+        &std::fs::read_to_string(&st_path).with_context(|| format!("cannot resume: {} is missing", st_path.display()))?,
+    )
+    .with_context(|| format!("invalid {}", st_path.display()))?;
+    if st.stage != stage.name() {
+        anyhow::bail!("cannot resume a `{}` run as `{}` ({})", st.stage, stage.name(), dir.display());
+    }
+    let w = dir.join(stage.weights_file());
+    let tensors = candle_core::safetensors::load(&w, &candle_core::Device::Cpu).with_context(|| format!("cannot read {}", w.display()))?;
+    for (name, _) in stage.store().vars() {
+        let t = tensors.get(&name).ok_or_else(|| anyhow::anyhow!("missing tensor `{name}` in {}", w.display()))?;
+        stage.store().set_var(&name, t)?;
+    }
+    let o = dir.join(OPTIMIZER_FILE);
+    opt.load_state(&candle_core::safetensors::load(&o, &candle_core::Device::Cpu).with_context(|| format!("cannot read {}", o.display()))?)?;
+    Ok(st.step)
+}
+
+/// Train `stage` for `args.steps` optimizer steps (continuing a checkpoint with `--resume`).
+pub fn run(stage: &dyn Stage, setup: &DataSetup, args: &StageArgs, o: Optimisation) -> anyhow::Result<()> {
+    let run_dir = &args.out;
+    std::fs::create_dir_all(run_dir)?;
+    let vars = stage.store().vars();
+    if vars.is_empty() {
+        anyhow::bail!("stage `{}` has no trainable parameters", stage.name());
+    }
+    let var_list: Vec<candle_core::Var> = vars.iter().map(|(_, v)| v.clone()).collect();
+    let mut opt = AdamW::new(vars, o.adamw.clone())?;
+    let start = match &args.resume {
+        Some(from) => {
+            let s = resume(stage, &mut opt, from)?;
+            if from != run_dir {
+                // Continue into a new directory: carry the metrics over.
+                let m = from.join(crate::metrics::METRICS_FILE);
+                if m.exists() {
+                    std::fs::copy(&m, run_dir.join(crate::metrics::METRICS_FILE))?;
+                }
+            }
+            s
+        }
+        None => 0,
+    };
+    if start >= args.steps {
+        anyhow::bail!("checkpoint is at step {start}, nothing to do for --steps {}", args.steps);
+    }
+    let mut metrics = if start > 0 { MetricsWriter::resume(run_dir, start)? } else { MetricsWriter::create(run_dir)? };
+    let val: Vec<BatchTensors> = setup
+        .val_batches(args, o.batch_size)?
+        .iter()
+        .map(|b| b.to_tensors(&args.device))
+        .collect::<candle_core::Result<_>>()?;
+    let mut loader = setup.train_loader(args, o.batch_size, start)?;
+    let mut bar = TrainProgress::new(args.steps, start);
+    let mut state = TrainerState {
+        stage: stage.name().into(),
+        step: start,
+        total_steps: args.steps,
+        seed: args.seed,
+        rng: "per-step streams Rng::derive(seed, \"step/<n>\")".into(),
+        batch_size: o.batch_size,
+    };
+    let t0 = std::time::Instant::now();
+    for step in start..args.steps {
+        let batch = loader
+            .next()
+            .ok_or_else(|| anyhow::anyhow!("data loader ended early at step {step}"))??
+            .to_tensors(&args.device)?;
+        let mut rng = step_rng(args.seed, step);
+        let (loss, terms) = stage.loss(&batch, step, &mut rng)?;
+        let loss_v = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+        if !loss_v.is_finite() {
+            anyhow::bail!("loss became {loss_v} at step {step}; stopping (last checkpoint kept)");
+        }
+        let mut grads = loss.backward()?;
+        let gnorm = clip_grad_norm(&mut grads, &var_list, o.grad_clip)?;
+        let lr = o.schedule.lr(step);
+        opt.set_lr(lr);
+        opt.step(&grads)?;
+        bar.update(step + 1, loss_v, o.batch_size);
+        let done = step + 1;
+        state.step = done;
+        if done % args.log_every == 0 || done == args.steps {
+            let mut row: Vec<(String, f64)> = vec![("loss".into(), loss_v), ("lr".into(), lr), ("grad_norm".into(), gnorm)];
+            row.extend(terms);
+            row.push(("samples_per_s".into(), bar.samples_per_sec()));
+            row.push(("elapsed_s".into(), t0.elapsed().as_secs_f64()));
+            if !val.is_empty() && (done % args.val_every == 0 || done == args.steps) {
+                let mut tot = 0.0;
+                for (i, b) in val.iter().enumerate() {
+                    tot += stage.val_loss(b, &mut step_rng(args.seed ^ 0xa11, i as u64))?;
+                }
+                row.push(("val_loss".into(), tot / val.len() as f64));
+            }
+            let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
+            metrics.log(done, &refs)?;
+        }
+        if done % args.ckpt_every == 0 || done == args.steps {
+            save_checkpoint(stage, &opt, &state, run_dir)?;
+        }
+    }
+    bar.finish();
+    Ok(())
+}

@@ -1,0 +1,128 @@
+//! Stage `pearl train` (paper Sec. 3.4): the supervised objective
+//! `omega(n) 25 MSE(a_hat, a*) + 0.1 L_dct + 1 mean_k MSE(q_k, q*_wm)` with the VLM base, the
+//! world model and the VAE frozen and gradients flowing through the frozen world model into q_k.
+
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Tensor};
+use pearl_data::BatchTensors;
+use pearl_model::checkpoint::{self, FrozenSources, Manifest, STATS_FILE, TOKENIZER_FILE};
+use pearl_model::params::trainable_sft;
+use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
+use pearl_nn::rng::Rng;
+use pearl_nn::store::ParamStore;
+
+use super::runner::Stage;
+use crate::losses::{sft_objective, LossWeights};
+
+pub struct SftStage {
+    store: ParamStore,
+    policy: PearlPolicy,
+    cfg: PearlConfig,
+    weights: LossWeights,
+    frozen: FrozenSources,
+    artifacts: PathBuf,
+    bos_id: u32,
+    pad_id: u32,
+}
+
+/// Loss weights of a config (Table 9).
+pub fn loss_weights(cfg: &PearlConfig) -> LossWeights {
+    let t = &cfg.training;
+    LossWeights {
+        lambda_mse: t.lambda_mse,
+        lambda_dct: t.lambda_dct,
+        lambda_align: t.lambda_align,
+        t_warm: t.mse_warmup_steps as u64,
+        dct_freq_split: t.dct_freq_split,
+        ..LossWeights::libero()
+    }
+}
+
+/// Rows of prompt ids of a collated batch.
+pub fn prompt_rows(b: &BatchTensors) -> candle_core::Result<Vec<Vec<u32>>> {
+    let ids = b.tokens.to_vec2::<u32>()?;
+    let lens = b.token_lens.to_vec1::<u32>()?;
+    Ok(ids.into_iter().zip(lens).map(|(r, n)| r[..n as usize].to_vec()).collect())
+}
+
+impl SftStage {
+    /// `world_model`: the `world_model.safetensors` to freeze (None only with
+    /// `--allow-untrained-wm`); `artifacts`: where `dataset_statistics.json` and `tokenizer.json`
+    /// were written.
+    #[allow(clippy::too_many_arguments)]
+    pub fn new(
+        cfg: &PearlConfig,
+        world_model: Option<PathBuf>,
+        seed: u64,
+        artifacts: &Path,
+        bos_id: u32,
+        pad_id: u32,
+        dev: &candle_core::Device,
+    ) -> anyhow::Result<Self> {
+        let store = ParamStore::new(seed, trainable_sft);
+        if let Some(wm) = &world_model {
+            store.load_safetensors(wm, "", dev)?;
+        }
+        let policy = PearlPolicy::new(cfg, store.vb(DType::F32, dev))?;
+        if world_model.is_some() {
+            store.require_loaded(|n| n.starts_with("world_model."), "the world-model checkpoint")?;
+        }
+        let frozen = FrozenSources { backbone: vec![], world_model: world_model.map(|p| std::fs::canonicalize(&p).unwrap_or(p)), init_seed: seed };
+        Ok(Self {
+            store,
+            policy,
+            cfg: cfg.clone(),
+            weights: loss_weights(cfg),
+            frozen,
+            artifacts: artifacts.to_path_buf(),
+            bos_id,
+            pad_id,
+        })
+    }
+
+    pub fn policy(&self) -> &PearlPolicy {
+        &self.policy
+    }
+
+    fn objective(&self, b: &BatchTensors, step: u64, rng: &mut Rng, train: bool) -> anyhow::Result<crate::losses::SftLoss> {
+        let input = PolicyInput::from_prompt_rows(b.images.clone(), b.proprio.clone(), &prompt_rows(b)?, self.bos_id, self.pad_id)?;
+        let out = self.policy.forward(&input, ForwardOptions { k: self.cfg.refine.k, train, plan_noise: true }, rng)?;
+        let q_star = self.policy.teacher_condition(&b.teacher)?;
+        Ok(sft_objective(step, &out.actions, &b.actions, &out.trace.queries(), &q_star, &self.weights)?)
+    }
+}
+
+impl Stage for SftStage {
+    fn name(&self) -> &'static str {
+        "train"
+    }
+    fn store(&self) -> &ParamStore {
+        &self.store
+    }
+    fn weights_file(&self) -> &'static str {
+        checkpoint::WEIGHTS_FILE
+    }
+    fn loss(&self, b: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
+        let l = self.objective(b, step, rng, true)?;
+        let terms = l.scalars()?.into_iter().filter(|(k, _)| *k != "total").map(|(k, v)| (k.to_string(), v)).collect::<Vec<_>>();
+        let mut terms = terms;
+        terms.push(("omega".into(), l.omega));
+        Ok((l.total, terms))
+    }
+    fn val_loss(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64> {
+        // Validation reports the action MSE on held-out episodes (the quantity that matters).
+        let l = self.objective(b, u64::MAX, rng, false)?;
+        Ok(l.mse.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+    }
+    fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()> {
+        checkpoint::save(dir, &self.cfg, &self.store, &Manifest::new(step as usize, self.frozen.clone()))?;
+        for f in [STATS_FILE, TOKENIZER_FILE] {
+            let src = self.artifacts.join(f);
+            if src.exists() {
+                std::fs::copy(&src, dir.join(f))?;
+            }
+        }
+        Ok(())
+    }
+}
