@@ -23,6 +23,8 @@ enum Command {
     TrainWm(cmd::train::TrainWmArgs),
     /// Supervised PearlVLA training (paper Sec. 3.4).
     Train(cmd::train::TrainArgs),
+    /// Serve a policy (openpi websocket at `/`, OFT `POST /act`, `GET /healthz`).
+    Serve(cmd::serve::ServeArgs),
     /// PNG training curves of a run directory.
     Plot(cmd::plot::PlotArgs),
     /// Datasets: statistics and contact sheets.
@@ -39,6 +41,7 @@ fn main() {
         Command::TrainWm(a) => cmd::train::run_wm(a),
         Command::Train(a) => cmd::train::run_sft(a),
         Command::Plot(a) => cmd::plot::run(a),
+        Command::Serve(a) => cmd::serve::run(a),
         Command::Data(c) => cmd::data::run(c),
     };
     if let Err(e) = result {

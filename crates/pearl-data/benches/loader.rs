@@ -70,11 +70,13 @@ fn write(
     w.finalize()
 }
 
-fn bench(name: &str, video: bool, workers: usize) -> anyhow::Result<()> {
+fn bench(name: &str, video: bool, workers: usize, cache: usize) -> anyhow::Result<()> {
     let dir = tempfile::tempdir()?;
     let root = dir.path().join("ds");
     write(&root, video, 20, 50, 64)?;
-    let ds = Arc::new(LeRobotDataset::open(&root)?);
+    let mut ds = LeRobotDataset::open(&root)?;
+    ds.set_video_cache_episodes(cache);
+    let ds = Arc::new(ds);
     let spec = SampleSpec {
         image_size: 64,
         history: 1,
@@ -122,13 +124,24 @@ fn main() -> anyhow::Result<()> {
         .ok()
         .and_then(|s| s.parse().ok())
         .unwrap_or(2);
-    bench("png-in-parquet x2 cameras", false, workers)?;
+    bench("png-in-parquet x2 cameras", false, workers, 32)?;
     if std::process::Command::new("ffmpeg")
         .arg("-version")
         .output()
         .is_ok()
     {
-        bench("png camera + AV1 video camera", true, workers)?;
+        bench(
+            "png camera + AV1 video camera, all 20 episodes cached",
+            true,
+            workers,
+            32,
+        )?;
+        bench(
+            "png camera + AV1 video camera, cache of 2 episodes (cold decodes)",
+            true,
+            workers,
+            2,
+        )?;
     }
     Ok(())
 }

@@ -217,6 +217,22 @@ mod tests {
     }
 
     #[test]
+    fn appended_suffix_token_like_openvla() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("tokenizer.json");
+        let tok = build_word_level(&["stack the cups".to_string()], OPENVLA_PROMPT, &path).unwrap();
+        let p = PromptTokenizer::new(tok, OPENVLA_PROMPT, vec![99], 7);
+        let ids = p.encode("Stack the CUPS").unwrap();
+        assert_eq!(*ids.last().unwrap(), 99);
+        assert_eq!(ids.iter().filter(|&&i| i == 99).count(), 1);
+        assert_eq!(p.pad_id(), 7);
+        assert_eq!(
+            openvla_prompt("Stack the CUPS"),
+            "In: What action should the robot take to stack the cups?\nOut:"
+        );
+    }
+
+    #[test]
     fn missing_tokenizer_names_file() {
         let err = PromptTokenizer::openvla("/nonexistent/tokenizer.json").unwrap_err();
         assert!(format!("{err:#}").contains("/nonexistent/tokenizer.json"));

@@ -188,11 +188,18 @@ impl InplaceOp2 for FusedAdamWOp<'_> {
         "pearl-fused-adamw"
     }
 
-    fn cpu_fwd(&self, s1: &mut CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<()> {
+    fn cpu_fwd(
+        &self,
+        s1: &mut CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<()> {
         let (CpuStorage::F32(p), CpuStorage::F32(g)) = (s1, s2) else {
             candle_core::bail!("fused AdamW needs f32 parameter and gradient");
         };
-        let (Some((p0, p1)), Some((g0, g1))) = (l1.contiguous_offsets(), l2.contiguous_offsets()) else {
+        let (Some((p0, p1)), Some((g0, g1))) = (l1.contiguous_offsets(), l2.contiguous_offsets())
+        else {
             candle_core::bail!("fused AdamW needs contiguous parameter and gradient");
         };
         let mut m = self.m.borrow_mut();
@@ -352,7 +359,11 @@ impl AdamW {
 
     /// Total number of optimised parameters.
     pub fn num_params(&self) -> usize {
-        self.groups.iter().flat_map(|g| &g.params).map(|p| p.var.elem_count()).sum()
+        self.groups
+            .iter()
+            .flat_map(|g| &g.params)
+            .map(|p| p.var.elem_count())
+            .sum()
     }
 
     /// `(name, var)` of every optimised parameter, in group order.
@@ -470,7 +481,9 @@ impl AdamW {
                     Tensor::from_slice(m, p.var.shape(), &Device::Cpu)?,
                     Tensor::from_slice(v, p.var.shape(), &Device::Cpu)?,
                 ),
-                Moments::Device { m, v } => (m.to_device(&Device::Cpu)?, v.to_device(&Device::Cpu)?),
+                Moments::Device { m, v } => {
+                    (m.to_device(&Device::Cpu)?, v.to_device(&Device::Cpu)?)
+                }
             };
             out.insert(format!("{STATE_PREFIX}{}.exp_avg", p.name), m);
             out.insert(format!("{STATE_PREFIX}{}.exp_avg_sq", p.name), v);
@@ -491,9 +504,9 @@ impl AdamW {
     /// unless the whole state is valid.
     pub fn load_state(&mut self, state: &HashMap<String, Tensor>) -> Result<()> {
         let get = |key: &str| -> Result<&Tensor> {
-            state
-                .get(key)
-                .ok_or_else(|| candle_core::Error::Msg(format!("optimizer state has no tensor `{key}`")))
+            state.get(key).ok_or_else(|| {
+                candle_core::Error::Msg(format!("optimizer state has no tensor `{key}`"))
+            })
         };
         let scalar = |key: &str| -> Result<u64> {
             let t = get(key)?;
@@ -504,7 +517,9 @@ impl AdamW {
                 .map_err(|e| candle_core::Error::Msg(format!("optimizer state `{key}`: {e}")))?;
             match v.as_slice() {
                 [x] if *x >= 0.0 && x.fract() == 0.0 => Ok(*x as u64),
-                _ => candle_core::bail!("optimizer state `{key}` is not a single non-negative integer"),
+                _ => candle_core::bail!(
+                    "optimizer state `{key}` is not a single non-negative integer"
+                ),
             }
         };
         let steps = scalar(STATE_STEP_KEY)?;
@@ -702,7 +717,11 @@ mod tests {
     }
 
     fn vec_of(v: &Var) -> Vec<f32> {
-        v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+        v.as_tensor()
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
     }
 
     #[test]
@@ -732,7 +751,10 @@ mod tests {
                 opt.step(&grads_for(&[(&p, &g)])?)?;
                 let got = vec_of(&p);
                 for (a, b) in got.iter().zip(want) {
-                    assert!((*a as f64 - b).abs() < 2e-7, "fused={fused}: {got:?} vs {want:?}");
+                    assert!(
+                        (*a as f64 - b).abs() < 2e-7,
+                        "fused={fused}: {got:?} vs {want:?}"
+                    );
                 }
             }
             assert_eq!(opt.step_count(), 3);
@@ -751,11 +773,23 @@ mod tests {
             .map(|s| rng.randn(*s, DType::F32, &dev))
             .collect::<Result<_>>()?;
         let grads: Vec<Vec<Tensor>> = (0..4)
-            .map(|_| shapes.iter().map(|s| rng.randn(*s, DType::F32, &dev)).collect())
+            .map(|_| {
+                shapes
+                    .iter()
+                    .map(|s| rng.randn(*s, DType::F32, &dev))
+                    .collect()
+            })
             .collect::<Result<_>>()?;
         let run = |fused: bool| -> Result<Vec<Vec<f32>>> {
-            let vars: Vec<Var> = init.iter().map(|t| Var::from_tensor(&t.copy()?)).collect::<Result<_>>()?;
-            let named = vars.iter().enumerate().map(|(i, v)| (format!("w{i}"), v.clone())).collect();
+            let vars: Vec<Var> = init
+                .iter()
+                .map(|t| Var::from_tensor(&t.copy()?))
+                .collect::<Result<_>>()?;
+            let named = vars
+                .iter()
+                .enumerate()
+                .map(|(i, v)| (format!("w{i}"), v.clone()))
+                .collect();
             let mut opt = AdamW::new(named, AdamWConfig::default())?;
             opt.set_fused(fused);
             for gstep in &grads {
@@ -785,7 +819,11 @@ mod tests {
         let mut opt = AdamW::with_groups(
             vec![
                 ParamGroup::new("refine", vec![("a".into(), a.clone())]).with_lr(1e-5),
-                ParamGroup::new("head", vec![("b".into(), b.clone()), ("c".into(), c.clone())]).with_lr(5e-6),
+                ParamGroup::new(
+                    "head",
+                    vec![("b".into(), b.clone()), ("c".into(), c.clone())],
+                )
+                .with_lr(5e-6),
             ],
             cfg,
         )?;
@@ -796,7 +834,10 @@ mod tests {
         assert!((vec_of(&b)[0] + 5e-6).abs() < 1e-10);
         assert_eq!(vec_of(&c)[0], 0.0);
         opt.set_lr_scale(0.5);
-        assert_eq!(opt.group_lrs(), vec![("refine".into(), 5e-6), ("head".into(), 2.5e-6)]);
+        assert_eq!(
+            opt.group_lrs(),
+            vec![("refine".into(), 5e-6), ("head".into(), 2.5e-6)]
+        );
         assert!(opt.set_group_lr("nope", 1.0).is_err());
         let st = opt.state()?;
         assert_eq!(st["state.c.step"].to_vec1::<f64>()?, vec![0.0]);
@@ -818,7 +859,9 @@ mod tests {
         let dev = Device::Cpu;
         let mut rng = Rng::new(11);
         let w0 = rng.randn((4, 3), DType::F32, &dev)?;
-        let gs: Vec<Tensor> = (0..5).map(|_| rng.randn((4, 3), DType::F32, &dev)).collect::<Result<_>>()?;
+        let gs: Vec<Tensor> = (0..5)
+            .map(|_| rng.randn((4, 3), DType::F32, &dev))
+            .collect::<Result<_>>()?;
         // Straight run of 5 steps.
         let w = Var::from_tensor(&w0.copy()?)?;
         let mut opt = AdamW::new(vec![("w".into(), w.clone())], AdamWConfig::default())?;
@@ -846,7 +889,10 @@ mod tests {
         let e = opt3.load_state(&bad).unwrap_err().to_string();
         assert!(e.contains("state.w.exp_avg_sq"), "{e}");
         let mut bad = saved;
-        bad.insert("state.w.exp_avg".into(), Tensor::zeros(5, DType::F32, &dev)?);
+        bad.insert(
+            "state.w.exp_avg".into(),
+            Tensor::zeros(5, DType::F32, &dev)?,
+        );
         let e = opt3.load_state(&bad).unwrap_err().to_string();
         assert!(e.contains("state.w.exp_avg"), "{e}");
         assert_eq!(opt3.step_count(), 5, "failed load must not change state");
@@ -867,10 +913,10 @@ mod tests {
             for _ in 0..2 {
                 let mut grads = grads_for(&[(&w, &g)])?;
                 if folded {
-                    let n = grad_norm(&grads, &[w.clone()])?;
+                    let n = grad_norm(&grads, std::slice::from_ref(&w))?;
                     opt.step_scaled(&grads, clip_coef(n, 1.0))?;
                 } else {
-                    clip_grad_norm(&mut grads, &[w.clone()], 1.0)?;
+                    clip_grad_norm(&mut grads, std::slice::from_ref(&w), 1.0)?;
                     opt.step(&grads)?;
                 }
             }
@@ -904,7 +950,8 @@ mod tests {
         assert!((s.lr(700) - (1e-5 + 0.5 * (2e-4 - 1e-5))).abs() < 1e-15);
         assert!((s.factor(200) - 1.0).abs() < 1e-12);
         // serde: min_lr defaults to 0.
-        let j: LrSchedule = serde_json::from_str(r#"{"peak_lr":0.001,"warmup":10,"total":100}"#).unwrap();
+        let j: LrSchedule =
+            serde_json::from_str(r#"{"peak_lr":0.001,"warmup":10,"total":100}"#).unwrap();
         assert_eq!(j, LrSchedule::new(1e-3, 10, 100));
         // No warm-up: starts at the peak.
         assert_eq!(LrSchedule::new(1.0, 0, 10).lr(0), 1.0);

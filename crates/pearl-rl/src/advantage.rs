@@ -37,12 +37,23 @@ impl GroupAdvantages {
 /// Paper App. B.4 on `rewards` laid out group-major with the `m` branches of a group contiguous
 /// (the layout of [`crate::branching`]; several rounds may be concatenated). `eps` is the
 /// stabiliser in the denominator, `min_std` the skip threshold (`std < min_std` is skipped).
-pub fn group_advantages(rewards: &[f32], m: usize, eps: f64, min_std: f64) -> anyhow::Result<GroupAdvantages> {
-    if m == 0 || rewards.len() % m != 0 {
-        anyhow::bail!("group_advantages: {} rewards are not a whole number of groups of M = {m}", rewards.len());
+pub fn group_advantages(
+    rewards: &[f32],
+    m: usize,
+    eps: f64,
+    min_std: f64,
+) -> anyhow::Result<GroupAdvantages> {
+    if m == 0 || !rewards.len().is_multiple_of(m) {
+        anyhow::bail!(
+            "group_advantages: {} rewards are not a whole number of groups of M = {m}",
+            rewards.len()
+        );
     }
     if let Some(i) = rewards.iter().position(|r| !r.is_finite()) {
-        anyhow::bail!("group_advantages: reward {i} is not finite ({})", rewards[i]);
+        anyhow::bail!(
+            "group_advantages: reward {i} is not finite ({})",
+            rewards[i]
+        );
     }
     let mut out = GroupAdvantages {
         adv: Vec::with_capacity(rewards.len()),
@@ -62,7 +73,8 @@ pub fn group_advantages(rewards: &[f32], m: usize, eps: f64, min_std: f64) -> an
             out.adv.extend(std::iter::repeat_n(0.0, m));
             out.mask.extend(std::iter::repeat_n(0.0, m));
         } else {
-            out.adv.extend(g.iter().map(|&r| ((r as f64 - mean) / (std + eps)) as f32));
+            out.adv
+                .extend(g.iter().map(|&r| ((r as f64 - mean) / (std + eps)) as f32));
             out.mask.extend(std::iter::repeat_n(1.0, m));
         }
     }
@@ -81,8 +93,8 @@ mod tests {
         let a = group_advantages(&r, 4, 1e-6, 1e-4)?;
         let s = 1.25f64.sqrt() + 1e-6;
         let want = [-1.5 / s, -0.5 / s, 0.5 / s, 1.5 / s];
-        for i in 0..4 {
-            assert!((a.adv[i] as f64 - want[i]).abs() < 1e-6, "{:?}", a.adv);
+        for (got, want) in a.adv.iter().zip(want) {
+            assert!((*got as f64 - want).abs() < 1e-6, "{:?}", a.adv);
         }
         assert_eq!(&a.adv[4..8], &[0.0; 4]);
         assert_eq!(a.mask, vec![1., 1., 1., 1., 0., 0., 0., 0., 1., 1., 1., 1.]);

@@ -22,7 +22,10 @@ pub fn repeat_branches(x: &Tensor, m: usize) -> anyhow::Result<Tensor> {
     exp.extend_from_slice(rest);
     let mut out = vec![b * m];
     out.extend_from_slice(rest);
-    Ok(x.unsqueeze(1)?.broadcast_as(exp)?.contiguous()?.reshape(out)?)
+    Ok(x.unsqueeze(1)?
+        .broadcast_as(exp)?
+        .contiguous()?
+        .reshape(out)?)
 }
 
 /// Paper App. B.2: draw `m` exploration branches around the base-path mean `mu` (`(B, 8, D)`):
@@ -31,7 +34,12 @@ pub fn repeat_branches(x: &Tensor, m: usize) -> anyhow::Result<Tensor> {
 ///
 /// `mu` is detached: sampled actions are stored constants of the rollout buffer; the PPO
 /// ratio recomputes `mu_theta` with gradients ([`crate::objective::log_ratio`]).
-pub fn branch_actions(mu: &Tensor, sigma_k: f64, m: usize, rng: &mut Rng) -> anyhow::Result<(Tensor, Tensor)> {
+pub fn branch_actions(
+    mu: &Tensor,
+    sigma_k: f64,
+    m: usize,
+    rng: &mut Rng,
+) -> anyhow::Result<(Tensor, Tensor)> {
     if !(sigma_k.is_finite() && sigma_k >= 0.0) {
         anyhow::bail!("branch_actions: sigma_k must be finite and >= 0, got {sigma_k}");
     }
@@ -47,7 +55,7 @@ pub fn branch_actions(mu: &Tensor, sigma_k: f64, m: usize, rng: &mut Rng) -> any
 pub fn branch_latents(z_base_k: &Tensor, a: &Tensor, w_k: f64) -> anyhow::Result<Tensor> {
     let b = z_base_k.dim(0)?;
     let n = a.dim(0)?;
-    if b == 0 || n % b != 0 {
+    if b == 0 || !n.is_multiple_of(b) {
         anyhow::bail!("branch_latents: {n} branch rows are not a multiple of {b} base rows");
     }
     if a.dims()[1..] != z_base_k.dims()[1..] {
@@ -82,14 +90,12 @@ mod tests {
         let mu_v = mu.to_vec3::<f32>()?;
         let a_v = a.to_vec3::<f32>()?;
         let e_v = eps.to_vec3::<f32>()?;
-        for bi in 0..b {
-            for i in 0..m {
-                let r = bi * m + i;
-                for t in 0..8 {
-                    for j in 0..d {
-                        let want = mu_v[bi][t][j] + 0.5 * e_v[r][t][j];
-                        assert!((a_v[r][t][j] - want).abs() < 1e-5);
-                    }
+        for (r, (ar, er)) in a_v.iter().zip(&e_v).enumerate() {
+            let mr = &mu_v[r / m];
+            for t in 0..8 {
+                for j in 0..d {
+                    let want = mr[t][j] + 0.5 * er[t][j];
+                    assert!((ar[t][j] - want).abs() < 1e-5);
                 }
             }
         }

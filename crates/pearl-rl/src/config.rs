@@ -109,16 +109,25 @@ impl RlConfig {
             }
         }
         if self.m < 2 {
-            anyhow::bail!("RlConfig.m must be >= 2 (a group needs a spread), got {}", self.m);
+            anyhow::bail!(
+                "RlConfig.m must be >= 2 (a group needs a spread), got {}",
+                self.m
+            );
         }
         if self.h_judge == 0 || self.batch == 0 || self.ppo_epochs == 0 {
             anyhow::bail!("RlConfig.h_judge, batch and ppo_epochs must be >= 1");
         }
         if !(0.0..1.0).contains(&self.c_ema_decay) {
-            anyhow::bail!("RlConfig.c_ema_decay must be in [0, 1), got {}", self.c_ema_decay);
+            anyhow::bail!(
+                "RlConfig.c_ema_decay must be in [0, 1), got {}",
+                self.c_ema_decay
+            );
         }
         if self.gamma != 0.0 {
-            anyhow::bail!("RlConfig.gamma: CRG-PRL is defined for gamma = 0 only, got {}", self.gamma);
+            anyhow::bail!(
+                "RlConfig.gamma: CRG-PRL is defined for gamma = 0 only, got {}",
+                self.gamma
+            );
         }
         Ok(())
     }
@@ -147,9 +156,15 @@ mod tests {
 
     #[test]
     fn invalid_settings_are_named() {
-        let c = RlConfig { m: 1, ..RlConfig::paper() };
+        let c = RlConfig {
+            m: 1,
+            ..RlConfig::paper()
+        };
         assert!(c.validate().unwrap_err().to_string().contains("m must"));
-        let c = RlConfig { sigma_norm: -1.0, ..RlConfig::paper() };
+        let c = RlConfig {
+            sigma_norm: -1.0,
+            ..RlConfig::paper()
+        };
         assert!(c.validate().unwrap_err().to_string().contains("sigma_norm"));
     }
 }

@@ -7,7 +7,8 @@
 //!   patchify + matmul so the backward pass is cheap on CPU), flattened (keeps *where* things
 //!   are) -> `frame_encoder.proj` -> `dim`;
 //! - `text.film`: a hashed bag of words of the instruction (`text_buckets`, L2-normalised)
-//!   -> FiLM `(1 + gamma) * x + beta` on every frame token;
+//!   -> FiLM `(1 + gamma) * x + beta` on every frame token, and `text.token`: the same bag
+//!   projected to a prefix token every frame attends to;
 //! - sinusoidal frame-index embedding, `temporal.{i}` causal pre-LN transformer blocks over the
 //!   ordered frames (frame `t` sees frames `<= t`, like Robometer's per-frame progress token),
 //!   `temporal.norm`;
@@ -85,18 +86,30 @@ impl LearnedScorerConfig {
     }
 
     pub fn validate(&self) -> anyhow::Result<()> {
-        if self.image_size == 0 || self.channels.is_empty() || self.dim == 0 || self.text_buckets == 0 {
-            anyhow::bail!("LearnedScorerConfig: image_size, channels, dim and text_buckets must be non-empty");
+        if self.image_size == 0
+            || self.channels.is_empty()
+            || self.dim == 0
+            || self.text_buckets == 0
+        {
+            anyhow::bail!(
+                "LearnedScorerConfig: image_size, channels, dim and text_buckets must be non-empty"
+            );
         }
-        if self.channels.len() >= usize::BITS as usize || self.image_size % (1 << self.channels.len()) != 0 {
+        if self.channels.len() >= usize::BITS as usize
+            || !self.image_size.is_multiple_of(1 << self.channels.len())
+        {
             anyhow::bail!(
                 "LearnedScorerConfig: image_size {} must be divisible by 2^{} (one halving per conv)",
                 self.image_size,
                 self.channels.len()
             );
         }
-        if self.heads == 0 || self.dim % self.heads != 0 || self.dim % 2 != 0 {
-            anyhow::bail!("LearnedScorerConfig: dim {} must be even and divisible by heads {}", self.dim, self.heads);
+        if self.heads == 0 || !self.dim.is_multiple_of(self.heads) || !self.dim.is_multiple_of(2) {
+            anyhow::bail!(
+                "LearnedScorerConfig: dim {} must be even and divisible by heads {}",
+                self.dim,
+                self.heads
+            );
         }
         Ok(())
     }
@@ -147,9 +160,20 @@ struct PatchConv {
 
 impl PatchConv {
     fn new(c_in: usize, c_out: usize, k: usize, vb: VarBuilder) -> candle_core::Result<Self> {
-        let weight = vb.get_with_hints((c_out, c_in, k, k), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+        let weight = vb.get_with_hints(
+            (c_out, c_in, k, k),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
         let bound = 1.0 / ((c_in * k * k) as f64).sqrt();
-        let bias = vb.get_with_hints(c_out, "bias", Init::Uniform { lo: -bound, up: bound })?;
+        let bias = vb.get_with_hints(
+            c_out,
+            "bias",
+            Init::Uniform {
+                lo: -bound,
+                up: bound,
+            },
+        )?;
         Ok(Self { weight, bias, k })
     }
 
@@ -164,7 +188,11 @@ impl PatchConv {
             .reshape((n * ho * wo, k * k * c))?;
         let c_out = self.weight.dim(0)?;
         // (out, in, kh, kw) -> (out, kh, kw, in) to match the patch layout.
-        let w2 = self.weight.permute((0, 2, 3, 1))?.contiguous()?.reshape((c_out, k * k * c))?;
+        let w2 = self
+            .weight
+            .permute((0, 2, 3, 1))?
+            .contiguous()?
+            .reshape((c_out, k * k * c))?;
         pearl_nn::linear::matmul_t(&patches, &w2)?
             .broadcast_add(&self.bias)?
             .reshape((n, ho, wo, c_out))
@@ -207,6 +235,7 @@ pub struct LearnedScorer {
     convs: Vec<PatchConv>,
     frame_proj: Linear,
     text_film: Linear,
+    text_token: Linear,
     blocks: Vec<EncoderBlock>,
     norm: LayerNorm,
     progress_head: Linear,
@@ -235,7 +264,12 @@ impl LearnedScorer {
         let mut convs = vec![];
         let mut c_in = 3;
         for (i, &c) in cfg.channels.iter().enumerate() {
-            convs.push(PatchConv::new(c_in, c, 2, vb.pp(format!("frame_encoder.conv{i}")))?);
+            convs.push(PatchConv::new(
+                c_in,
+                c,
+                2,
+                vb.pp(format!("frame_encoder.conv{i}")),
+            )?);
             c_in = c;
         }
         let s = cfg.spatial_out();
@@ -245,7 +279,8 @@ impl LearnedScorer {
             .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(Self {
             frame_proj: Linear::new(flat, cfg.dim, true, vb.pp("frame_encoder.proj"))?,
-            text_film: Linear::normal(cfg.text_buckets, 2 * cfg.dim, true, 0.02, vb.pp("text.film"))?,
+            text_film: Linear::new(cfg.text_buckets, 2 * cfg.dim, true, vb.pp("text.film"))?,
+            text_token: Linear::new(cfg.text_buckets, cfg.dim, true, vb.pp("text.token"))?,
             norm: LayerNorm::new(cfg.dim, 1e-5, vb.pp("temporal.norm"))?,
             progress_head: Linear::new(cfg.dim, 1, true, vb.pp("progress_head"))?,
             success_head: Linear::new(cfg.dim, 1, true, vb.pp("success_head"))?,
@@ -263,21 +298,39 @@ impl LearnedScorer {
 
     /// `frames` `(B, T, 3, S, S)`, `text` `(B, V)` -> (progress in [0, 1] `(B, T)`,
     /// success logits `(B, T)`). `train == true`: only ops that record a backward pass.
-    pub fn forward_t(&self, frames: &Tensor, text: &Tensor, train: bool) -> anyhow::Result<(Tensor, Tensor)> {
+    pub fn forward_t(
+        &self,
+        frames: &Tensor,
+        text: &Tensor,
+        train: bool,
+    ) -> anyhow::Result<(Tensor, Tensor)> {
         let (b, t, c, h, w) = frames.dims5()?;
         let s = self.cfg.image_size;
         if (c, h, w) != (3, s, s) {
-            anyhow::bail!("LearnedScorer: frames must be (B, T, 3, {s}, {s}), got {:?}", frames.dims());
+            anyhow::bail!(
+                "LearnedScorer: frames must be (B, T, 3, {s}, {s}), got {:?}",
+                frames.dims()
+            );
         }
         if text.dims() != [b, self.cfg.text_buckets] {
-            anyhow::bail!("LearnedScorer: text must be ({b}, {}), got {:?}", self.cfg.text_buckets, text.dims());
+            anyhow::bail!(
+                "LearnedScorer: text must be ({b}, {}), got {:?}",
+                self.cfg.text_buckets,
+                text.dims()
+            );
         }
         let dim = self.cfg.dim;
-        let mut x = frames.reshape((b * t, c, h, w))?.permute((0, 2, 3, 1))?.contiguous()?;
+        let mut x = frames
+            .reshape((b * t, c, h, w))?
+            .permute((0, 2, 3, 1))?
+            .contiguous()?;
         for conv in &self.convs {
             x = conv.forward(&x)?.silu()?;
         }
-        let x = self.frame_proj.forward(&x.flatten_from(1)?)?.reshape((b, t, dim))?;
+        let x = self
+            .frame_proj
+            .forward(&x.flatten_from(1)?)?
+            .reshape((b, t, dim))?;
         let film = self.text_film.forward(text)?;
         let gamma = (film.narrow(1, 0, dim)? + 1.0)?.unsqueeze(1)?;
         let beta = film.narrow(1, dim, dim)?.unsqueeze(1)?;
@@ -286,19 +339,27 @@ impl LearnedScorer {
         let pos = pearl_nn::embed::sinusoidal(&idx, dim, 100.0, &self.device)?
             .to_dtype(x.dtype())?
             .unsqueeze(0)?;
-        let mut x = x.broadcast_add(&pos)?;
-        let mask = causal_mask(t, x.dtype(), &self.device)?;
+        let x = x.broadcast_add(&pos)?;
+        // Instruction prefix token (position 0): every frame attends to it.
+        let tok = self.text_token.forward(text)?.unsqueeze(1)?;
+        let mut x = Tensor::cat(&[&tok, &x], 1)?;
+        let mask = causal_mask(t + 1, x.dtype(), &self.device)?;
         for blk in &self.blocks {
             x = blk.forward_t(&x, Some(&mask), train)?;
         }
-        let x = self.norm.forward_t(&x, train)?;
-        let progress = candle_nn::ops::sigmoid(&self.progress_head.forward(&x)?.squeeze(D::Minus1)?)?;
+        let x = self.norm.forward_t(&x.narrow(1, 1, t)?, train)?;
+        let progress =
+            candle_nn::ops::sigmoid(&self.progress_head.forward(&x)?.squeeze(D::Minus1)?)?;
         let success_logit = self.success_head.forward(&x)?.squeeze(D::Minus1)?;
         Ok((progress, success_logit))
     }
 
     /// Inputs as tensors (every sample must have the same number of frames).
-    pub fn inputs(&self, frames: &[Vec<FrameRgb>], instructions: &[String]) -> anyhow::Result<(Tensor, Tensor)> {
+    pub fn inputs(
+        &self,
+        frames: &[Vec<FrameRgb>],
+        instructions: &[String],
+    ) -> anyhow::Result<(Tensor, Tensor)> {
         if frames.len() != instructions.len() || frames.is_empty() {
             anyhow::bail!(
                 "LearnedScorer: {} frame sequences and {} instructions (need the same, > 0)",
@@ -314,19 +375,29 @@ impl LearnedScorer {
         let mut px = Vec::with_capacity(frames.len() * t * 3 * s * s);
         for (i, seq) in frames.iter().enumerate() {
             if seq.len() != t {
-                anyhow::bail!("LearnedScorer: sample {i} has {} frames, sample 0 has {t}", seq.len());
+                anyhow::bail!(
+                    "LearnedScorer: sample {i} has {} frames, sample 0 has {t}",
+                    seq.len()
+                );
             }
             for (j, f) in seq.iter().enumerate() {
-                px.extend(frame_pixels(f, s).map_err(|e| anyhow::anyhow!("sample {i} frame {j}: {e}"))?);
+                px.extend(
+                    frame_pixels(f, s).map_err(|e| anyhow::anyhow!("sample {i} frame {j}: {e}"))?,
+                );
             }
         }
-        let frames_t = Tensor::from_vec(px, (frames.len(), t, 3, s, s), &self.device)?.to_dtype(self.dtype)?;
+        let frames_t =
+            Tensor::from_vec(px, (frames.len(), t, 3, s, s), &self.device)?.to_dtype(self.dtype)?;
         let text: Vec<f32> = instructions
             .iter()
             .flat_map(|x| bag_of_words(x, self.cfg.text_buckets))
             .collect();
-        let text_t = Tensor::from_vec(text, (instructions.len(), self.cfg.text_buckets), &self.device)?
-            .to_dtype(self.dtype)?;
+        let text_t = Tensor::from_vec(
+            text,
+            (instructions.len(), self.cfg.text_buckets),
+            &self.device,
+        )?
+        .to_dtype(self.dtype)?;
         Ok((frames_t, text_t))
     }
 
@@ -347,7 +418,12 @@ impl LearnedScorer {
         }
         let p = Tensor::from_vec(p, (seqs.len(), t), &self.device)?.to_dtype(self.dtype)?;
         let q = Tensor::from_vec(q, (seqs.len(), t), &self.device)?.to_dtype(self.dtype)?;
-        Ok(ScorerBatch { frames: f, text, progress: Some(p), success: Some(q) })
+        Ok(ScorerBatch {
+            frames: f,
+            text,
+            progress: Some(p),
+            success: Some(q),
+        })
     }
 
     /// `MSE(progress, progress_target) + success_weight * BCE(success_logit, success_target)`
@@ -387,14 +463,22 @@ impl LearnedScorer {
     }
 
     /// One optimizer step on a labelled batch; returns the loss before the step.
-    pub fn train_step<O: Optimizer>(&self, opt: &mut O, batch: &ScorerBatch) -> anyhow::Result<ScorerLoss> {
+    pub fn train_step<O: Optimizer>(
+        &self,
+        opt: &mut O,
+        batch: &ScorerBatch,
+    ) -> anyhow::Result<ScorerLoss> {
         let l = self.batch_loss(batch)?;
         opt.backward_step(&l.total)?;
         Ok(l)
     }
 
     /// Per-frame progress and success probabilities (inference path).
-    pub fn predict(&self, frames: &[Vec<FrameRgb>], instructions: &[String]) -> anyhow::Result<Vec<FrameScores>> {
+    pub fn predict(
+        &self,
+        frames: &[Vec<FrameRgb>],
+        instructions: &[String],
+    ) -> anyhow::Result<Vec<FrameScores>> {
         let (f, text) = self.inputs(frames, instructions)?;
         let (p, z) = self.forward_t(&f, &text, false)?;
         let q = candle_nn::ops::sigmoid(&z)?;
@@ -409,16 +493,26 @@ impl LearnedScorer {
 
 impl RewardScorer for LearnedScorer {
     /// Samples of equal length are scored in one batch; results keep the input order.
-    fn score(&self, frames: &[Vec<FrameRgb>], instructions: &[String]) -> anyhow::Result<Vec<FrameScores>> {
+    fn score(
+        &self,
+        frames: &[Vec<FrameRgb>],
+        instructions: &[String],
+    ) -> anyhow::Result<Vec<FrameScores>> {
         if frames.len() != instructions.len() {
-            anyhow::bail!("LearnedScorer: {} frame sequences but {} instructions", frames.len(), instructions.len());
+            anyhow::bail!(
+                "LearnedScorer: {} frame sequences but {} instructions",
+                frames.len(),
+                instructions.len()
+            );
         }
         let mut out: Vec<Option<FrameScores>> = vec![None; frames.len()];
         let mut lens: Vec<usize> = frames.iter().map(Vec::len).collect();
         lens.sort_unstable();
         lens.dedup();
         for t in lens {
-            let idx: Vec<usize> = (0..frames.len()).filter(|&i| frames[i].len() == t).collect();
+            let idx: Vec<usize> = (0..frames.len())
+                .filter(|&i| frames[i].len() == t)
+                .collect();
             let f: Vec<Vec<FrameRgb>> = idx.iter().map(|&i| frames[i].clone()).collect();
             let s: Vec<String> = idx.iter().map(|&i| instructions[i].clone()).collect();
             for (i, sc) in idx.into_iter().zip(self.predict(&f, &s)?) {
@@ -427,7 +521,9 @@ impl RewardScorer for LearnedScorer {
         }
         out.into_iter()
             .enumerate()
-            .map(|(i, s)| s.ok_or_else(|| anyhow::anyhow!("LearnedScorer: sample {i} was not scored")))
+            .map(|(i, s)| {
+                s.ok_or_else(|| anyhow::anyhow!("LearnedScorer: sample {i} was not scored"))
+            })
             .collect()
     }
 }
@@ -531,7 +627,11 @@ pub mod recipe {
         }
         let check = |ep: &Episode| -> anyhow::Result<()> {
             if ep.frames.len() < n {
-                anyhow::bail!("recipe: episode of `{}` has {} frames, need >= {n}", ep.task, ep.frames.len());
+                anyhow::bail!(
+                    "recipe: episode of `{}` has {} frames, need >= {n}",
+                    ep.task,
+                    ep.frames.len()
+                );
             }
             Ok(())
         };
@@ -549,12 +649,20 @@ pub mod recipe {
                     progress: w.iter().map(|&i| progress_of(i, len)).collect(),
                     success: w
                         .iter()
-                        .map(|&i| if progress_of(i, len) >= success_from { 1.0 } else { 0.0 })
+                        .map(|&i| {
+                            if progress_of(i, len) >= success_from {
+                                1.0
+                            } else {
+                                0.0
+                            }
+                        })
                         .collect(),
                 }
             }
             SampleKind::OtherTask => {
-                let others: Vec<usize> = (0..episodes.len()).filter(|&j| episodes[j].task != ep.task).collect();
+                let others: Vec<usize> = (0..episodes.len())
+                    .filter(|&j| episodes[j].task != ep.task)
+                    .collect();
                 if others.is_empty() {
                     anyhow::bail!("recipe: no episode of another task than `{}`", ep.task);
                 }
@@ -606,13 +714,25 @@ pub mod recipe {
 
     /// `n` sequences: random anchor episode, kind drawn with the recipe's probabilities
     /// (other-task negatives fall back to positives when only one task exists).
-    pub fn sample_batch(episodes: &[Episode], n: usize, cfg: &RecipeConfig, rng: &mut Rng) -> anyhow::Result<Vec<LabelledSequence>> {
+    pub fn sample_batch(
+        episodes: &[Episode],
+        n: usize,
+        cfg: &RecipeConfig,
+        rng: &mut Rng,
+    ) -> anyhow::Result<Vec<LabelledSequence>> {
         if episodes.is_empty() {
             anyhow::bail!("recipe: no episodes");
         }
-        let probs = [cfg.p_positive, cfg.p_other_task, cfg.p_reversed, cfg.p_shuffled];
+        let probs = [
+            cfg.p_positive,
+            cfg.p_other_task,
+            cfg.p_reversed,
+            cfg.p_shuffled,
+        ];
         let total: f64 = probs.iter().sum();
-        if !(total > 0.0) || probs.iter().any(|p| !(p.is_finite() && *p >= 0.0)) {
+        if total.partial_cmp(&0.0) != Some(std::cmp::Ordering::Greater)
+            || probs.iter().any(|p| !(p.is_finite() && *p >= 0.0))
+        {
             anyhow::bail!("recipe: kind probabilities must be >= 0 with a positive sum");
         }
         let multi_task = episodes.iter().any(|e| e.task != episodes[0].task);
@@ -648,18 +768,33 @@ mod tests {
     use pearl_nn::store::ParamStore;
 
     fn frame(v: u8, w: usize, h: usize) -> FrameRgb {
-        FrameRgb::new(w, h, (0..w * h * 3).map(|i| v.wrapping_add(i as u8)).collect()).expect("frame")
+        FrameRgb::new(
+            w,
+            h,
+            (0..w * h * 3).map(|i| v.wrapping_add(i as u8)).collect(),
+        )
+        .expect("frame")
     }
 
     fn episode(task: &str, len: usize) -> Episode {
-        Episode { task: task.into(), frames: (0..len).map(|i| frame(i as u8 * 10, 5, 4)).collect() }
+        Episode {
+            task: task.into(),
+            frames: (0..len).map(|i| frame(i as u8 * 10, 5, 4)).collect(),
+        }
     }
 
     #[test]
     fn every_parameter_gets_a_correct_gradient() -> anyhow::Result<()> {
         let dev = Device::Cpu;
         let store = ParamStore::all_trainable(3);
-        let cfg = LearnedScorerConfig { image_size: 8, channels: vec![4, 4], dim: 8, heads: 2, text_buckets: 16, ..LearnedScorerConfig::small() };
+        let cfg = LearnedScorerConfig {
+            image_size: 8,
+            channels: vec![4, 4],
+            dim: 8,
+            heads: 2,
+            text_buckets: 16,
+            ..LearnedScorerConfig::small()
+        };
         let m = LearnedScorer::new(cfg, store.vb(DType::F64, &dev))?;
         let mut rng = Rng::new(4);
         let frames = rng.randn((2, 3, 3, 8, 8), DType::F64, &dev)?;
@@ -672,8 +807,14 @@ mod tests {
                 .map_err(|e| candle_core::Error::Msg(e.to_string()))
         };
         let vars = store.vars();
-        assert!(vars.iter().any(|(n, _)| n == "frame_encoder.conv0.weight"), "{:?}", vars.iter().map(|v| &v.0).collect::<Vec<_>>());
-        assert!(vars.iter().any(|(n, _)| n == "temporal.0.attn.q_proj.weight"));
+        assert!(
+            vars.iter().any(|(n, _)| n == "frame_encoder.conv0.weight"),
+            "{:?}",
+            vars.iter().map(|v| &v.0).collect::<Vec<_>>()
+        );
+        assert!(vars
+            .iter()
+            .any(|(n, _)| n == "temporal.0.attn.q_proj.weight"));
         assert_eq!(dead_gradients(&loss()?, &vars)?, Vec::<String>::new());
         for (name, var) in &vars {
             let c = check_var(name, var, 2, 1e-6, &loss)?;
@@ -685,18 +826,31 @@ mod tests {
     #[test]
     fn causal_scores_per_frame_and_grouping() -> anyhow::Result<()> {
         let dev = Device::Cpu;
-        let m = LearnedScorer::new(LearnedScorerConfig::small(), ParamStore::all_frozen(1).vb(DType::F32, &dev))?;
+        let m = LearnedScorer::new(
+            LearnedScorerConfig::small(),
+            ParamStore::all_frozen(1).vb(DType::F32, &dev),
+        )?;
         let a = vec![frame(0, 20, 10), frame(90, 20, 10), frame(180, 20, 10)];
         let mut b = a.clone();
         b[2] = frame(7, 20, 10);
-        let s = m.score(&[a.clone(), b, a[..2].to_vec()], &["open the drawer".into(), "open the drawer".into(), "x".into()])?;
+        let s = m.score(
+            &[a.clone(), b, a[..2].to_vec()],
+            &[
+                "open the drawer".into(),
+                "open the drawer".into(),
+                "x".into(),
+            ],
+        )?;
         assert_eq!(s.len(), 3);
         assert_eq!((s[0].progress.len(), s[2].progress.len()), (3, 2));
         // Causal: changing the last frame leaves earlier frames' scores unchanged.
         for t in 0..2 {
             assert!((s[0].progress[t] - s[1].progress[t]).abs() < 1e-6);
         }
-        assert!(s.iter().flat_map(|x| x.progress.iter().chain(&x.success)).all(|v| (0.0..=1.0).contains(v)));
+        assert!(s
+            .iter()
+            .flat_map(|x| x.progress.iter().chain(&x.success))
+            .all(|v| (0.0..=1.0).contains(v)));
         // Scoring a sample alone gives the same numbers as in a batch.
         let alone = m.score(&[a], &["open the drawer".into()])?;
         assert!((alone[0].progress[2] - s[0].progress[2]).abs() < 1e-5);
@@ -717,34 +871,69 @@ mod tests {
 
     #[test]
     fn recipe_labels_follow_the_documented_rules() -> anyhow::Result<()> {
-        let eps = vec![episode("stack the cups", 11), episode("open the drawer", 11)];
-        let cfg = RecipeConfig { seq_len: 3, success_tail: 0.1, ..RecipeConfig::default() };
+        let eps = vec![
+            episode("stack the cups", 11),
+            episode("open the drawer", 11),
+        ];
+        let cfg = RecipeConfig {
+            seq_len: 3,
+            success_tail: 0.1,
+            ..RecipeConfig::default()
+        };
         let mut rng = Rng::new(2);
         for _ in 0..20 {
             let p = sample_sequence(&eps, 0, SampleKind::Positive, &cfg, &mut rng)?;
             assert!(p.progress.windows(2).all(|w| w[0] < w[1]), "forward order");
             for (f, (&pr, &su)) in p.frames.iter().zip(p.progress.iter().zip(&p.success)) {
-                let i = eps[0].frames.iter().position(|g| g == f).expect("frame from episode");
+                let i = eps[0]
+                    .frames
+                    .iter()
+                    .position(|g| g == f)
+                    .expect("frame from episode");
                 assert!((pr - i as f32 / 10.0).abs() < 1e-6);
-                assert_eq!(su, if i >= 9 { 1.0 } else { 0.0 }, "success where progress >= 0.9");
+                assert_eq!(
+                    su,
+                    if i >= 9 { 1.0 } else { 0.0 },
+                    "success where progress >= 0.9"
+                );
             }
             let o = sample_sequence(&eps, 0, SampleKind::OtherTask, &cfg, &mut rng)?;
             assert_eq!(o.instruction, "stack the cups");
             assert!(o.frames.iter().all(|f| eps[1].frames.contains(f)));
             assert!(o.progress.iter().chain(&o.success).all(|&v| v == 0.0));
             let r = sample_sequence(&eps, 1, SampleKind::Reversed, &cfg, &mut rng)?;
-            assert!(r.progress.windows(2).all(|w| w[0] > w[1]), "rewound progress decreases");
+            assert!(
+                r.progress.windows(2).all(|w| w[0] > w[1]),
+                "rewound progress decreases"
+            );
             assert!(r.success.iter().all(|&v| v == 0.0));
             let s = sample_sequence(&eps, 1, SampleKind::Shuffled, &cfg, &mut rng)?;
-            let idx: Vec<usize> = s.frames.iter().map(|f| eps[1].frames.iter().position(|g| g == f).unwrap_or(99)).collect();
-            assert!(!idx.windows(2).all(|w| w[0] < w[1]) && !idx.windows(2).all(|w| w[0] > w[1]), "{idx:?}");
+            let idx: Vec<usize> = s
+                .frames
+                .iter()
+                .map(|f| eps[1].frames.iter().position(|g| g == f).unwrap_or(99))
+                .collect();
+            assert!(
+                !idx.windows(2).all(|w| w[0] < w[1]) && !idx.windows(2).all(|w| w[0] > w[1]),
+                "{idx:?}"
+            );
         }
-        let z = RecipeConfig { reversed_label: ReversedLabel::Zero, ..cfg.clone() };
-        assert!(sample_sequence(&eps, 0, SampleKind::Reversed, &z, &mut rng)?.progress.iter().all(|&v| v == 0.0));
+        let z = RecipeConfig {
+            reversed_label: ReversedLabel::Zero,
+            ..cfg.clone()
+        };
+        assert!(
+            sample_sequence(&eps, 0, SampleKind::Reversed, &z, &mut rng)?
+                .progress
+                .iter()
+                .all(|&v| v == 0.0)
+        );
         assert!(sample_sequence(&eps[..1], 0, SampleKind::OtherTask, &cfg, &mut rng).is_err());
         let batch = recipe::sample_batch(&eps[..1], 16, &cfg, &mut rng)?;
         assert_eq!(batch.len(), 16);
-        assert!(sample_sequence(&[episode("a", 2)], 0, SampleKind::Positive, &cfg, &mut rng).is_err());
+        assert!(
+            sample_sequence(&[episode("a", 2)], 0, SampleKind::Positive, &cfg, &mut rng).is_err()
+        );
         Ok(())
     }
 }

@@ -26,10 +26,13 @@ pub mod mdp;
 pub mod objective;
 pub mod reward;
 
-
 pub use advantage::{group_advantages, GroupAdvantages};
 pub use branching::{branch_actions, branch_latents, repeat_branches};
 pub use config::RlConfig;
 pub use mdp::{sigma_k, sigmas, WriteBackScale};
-pub use objective::{edit_penalty, edit_rms_diag, kl_guardrail, log_ratio, ppo_clip_loss, total_loss};
-pub use reward::{process_reward, reward_beta_index, wm_calls_per_sample, FrameRgb, FrameScores, RewardScorer};
+pub use objective::{
+    edit_penalty, edit_rms_diag, kl_guardrail, log_ratio, ppo_clip_loss, total_loss,
+};
+pub use reward::{
+    process_reward, reward_beta_index, wm_calls_per_sample, FrameRgb, FrameScores, RewardScorer,
+};

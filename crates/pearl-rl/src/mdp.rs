@@ -17,7 +17,11 @@ pub fn sigma_k(sigma_norm: f64, c_k: f64, w_k: f64, eps_w: f64) -> f64 {
 /// `sigma_k` for every round from the stored `c_k` and the frozen write-back schedule `w_k`.
 pub fn sigmas(cfg: &RlConfig, c: &[f32], w: &[f32]) -> anyhow::Result<Vec<f64>> {
     if c.len() != w.len() {
-        anyhow::bail!("sigmas: {} write-back scales c_k but {} weights w_k", c.len(), w.len());
+        anyhow::bail!(
+            "sigmas: {} write-back scales c_k but {} weights w_k",
+            c.len(),
+            w.len()
+        );
     }
     c.iter()
         .zip(w)
@@ -25,7 +29,9 @@ pub fn sigmas(cfg: &RlConfig, c: &[f32], w: &[f32]) -> anyhow::Result<Vec<f64>> 
         .map(|(k, (&c, &w))| {
             let s = sigma_k(cfg.sigma_norm, c as f64, w as f64, cfg.eps_w);
             if !(s.is_finite() && s > 0.0) {
-                anyhow::bail!("sigma_{k} = {s} is not a positive number (c_{k} = {c}, w_{k} = {w})");
+                anyhow::bail!(
+                    "sigma_{k} = {s} is not a positive number (c_{k} = {c}, w_{k} = {w})"
+                );
             }
             Ok(s)
         })
@@ -37,7 +43,11 @@ pub fn rms(x: &Tensor) -> anyhow::Result<f64> {
     if x.elem_count() == 0 {
         anyhow::bail!("RMS of an empty tensor");
     }
-    Ok(x.to_dtype(DType::F64)?.sqr()?.mean_all()?.to_scalar::<f64>()?.sqrt())
+    Ok(x.to_dtype(DType::F64)?
+        .sqr()?
+        .mean_all()?
+        .to_scalar::<f64>()?
+        .sqrt())
 }
 
 /// Estimator of the per-round SFT write-back scale `c_k = EMA[RMS(w_k mu_SFT(x_k))] + eps_c`,
@@ -109,7 +119,9 @@ impl WriteBackScale {
 
     /// `c_k` for every round (error naming the first round without data).
     pub fn finish(&self) -> anyhow::Result<Vec<f32>> {
-        (0..self.ema.len()).map(|k| self.c(k).map(|c| c as f32)).collect()
+        (0..self.ema.len())
+            .map(|k| self.c(k).map(|c| c as f32))
+            .collect()
     }
 }
 
@@ -143,7 +155,9 @@ mod tests {
         s.update(0, &Tensor::full(2f32, (2, 8, 4), &dev)?, 0.5)?;
         s.update(0, &Tensor::full(4f32, (2, 8, 4), &dev)?, 0.5)?;
         // Round 1: entries +-3 -> RMS 3, w = 0.1 -> 0.3.
-        let v: Vec<f32> = (0..64).map(|i| if i % 2 == 0 { 3.0 } else { -3.0 }).collect();
+        let v: Vec<f32> = (0..64)
+            .map(|i| if i % 2 == 0 { 3.0 } else { -3.0 })
+            .collect();
         s.update(1, &Tensor::from_vec(v, (2, 8, 4), &dev)?, 0.1)?;
         let c = s.finish()?;
         // Bias-corrected EMA of [1, 2] with d = 0.99: (0.99*0.01*1 + 0.01*2) / (1 - 0.99^2).
@@ -151,7 +165,9 @@ mod tests {
         assert!((c[0] as f64 - want0).abs() < 1e-6, "{c:?} vs {want0}");
         assert!((c[0] - 1.5025).abs() < 1e-3, "close to the plain mean 1.5");
         assert!((c[1] - 0.3).abs() < 1e-5);
-        assert!(s.update(2, &Tensor::ones(3, DType::F32, &dev)?, 1.0).is_err());
+        assert!(s
+            .update(2, &Tensor::ones(3, DType::F32, &dev)?, 1.0)
+            .is_err());
         let json = serde_json::to_string(&s)?;
         assert_eq!(serde_json::from_str::<WriteBackScale>(&json)?, s);
         Ok(())

@@ -20,7 +20,14 @@ const MAGIC: &[u8] = b"\x93NUMPY";
 fn header(descr: &str, shape: &[usize]) -> Vec<u8> {
     let dims = match shape {
         [one] => format!("({one},)"),
-        _ => format!("({})", shape.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")),
+        _ => format!(
+            "({})",
+            shape
+                .iter()
+                .map(|d| d.to_string())
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
     };
     let mut h = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': {dims}, }}");
     // magic (6) + version (2) + u16 length (2) + header + '\n' must be a multiple of 64.
@@ -39,7 +46,10 @@ fn header(descr: &str, shape: &[usize]) -> Vec<u8> {
 pub fn encode_u8(shape: &[usize], data: &[u8]) -> anyhow::Result<Vec<u8>> {
     let n: usize = shape.iter().product();
     if n != data.len() {
-        anyhow::bail!("npy: shape {shape:?} needs {n} elements, got {}", data.len());
+        anyhow::bail!(
+            "npy: shape {shape:?} needs {n} elements, got {}",
+            data.len()
+        );
     }
     let mut out = header("|u1", shape);
     out.extend_from_slice(data);
@@ -50,7 +60,10 @@ pub fn encode_u8(shape: &[usize], data: &[u8]) -> anyhow::Result<Vec<u8>> {
 pub fn encode_f32(shape: &[usize], data: &[f32]) -> anyhow::Result<Vec<u8>> {
     let n: usize = shape.iter().product();
     if n != data.len() {
-        anyhow::bail!("npy: shape {shape:?} needs {n} elements, got {}", data.len());
+        anyhow::bail!(
+            "npy: shape {shape:?} needs {n} elements, got {}",
+            data.len()
+        );
     }
     let mut out = header("<f4", shape);
     for v in data {
@@ -84,7 +97,8 @@ pub fn decode(bytes: &[u8]) -> anyhow::Result<NpyArray> {
     if bytes.len() < end {
         anyhow::bail!(".npy header truncated");
     }
-    let h = std::str::from_utf8(&bytes[start..end]).map_err(|_| anyhow::anyhow!(".npy header is not text"))?;
+    let h = std::str::from_utf8(&bytes[start..end])
+        .map_err(|_| anyhow::anyhow!(".npy header is not text"))?;
     let descr = dict_value(h, "descr")?;
     let descr = descr
         .strip_prefix('\'')
@@ -102,20 +116,30 @@ pub fn decode(bytes: &[u8]) -> anyhow::Result<NpyArray> {
         .split(',')
         .map(str::trim)
         .filter(|s| !s.is_empty())
-        .map(|s| s.parse::<usize>().map_err(|_| anyhow::anyhow!("bad npy dim `{s}`")))
+        .map(|s| {
+            s.parse::<usize>()
+                .map_err(|_| anyhow::anyhow!("bad npy dim `{s}`"))
+        })
         .collect::<anyhow::Result<Vec<usize>>>()?;
     let n: usize = shape.iter().product();
     let body = &bytes[end..];
     let data = match descr {
         "|u1" | "<u1" | "u1" => {
             if body.len() != n {
-                anyhow::bail!(".npy body has {} bytes, shape {shape:?} needs {n}", body.len());
+                anyhow::bail!(
+                    ".npy body has {} bytes, shape {shape:?} needs {n}",
+                    body.len()
+                );
             }
             NpyData::U8(body.to_vec())
         }
         "<f4" => {
             if body.len() != 4 * n {
-                anyhow::bail!(".npy body has {} bytes, shape {shape:?} needs {}", body.len(), 4 * n);
+                anyhow::bail!(
+                    ".npy body has {} bytes, shape {shape:?} needs {}",
+                    body.len(),
+                    4 * n
+                );
             }
             NpyData::F32(
                 body.chunks_exact(4)
@@ -146,7 +170,10 @@ mod tests {
         assert_eq!(a.shape, vec![2, 2, 2, 3]);
         assert_eq!(a.data, NpyData::U8(data));
         let f = decode(&encode_f32(&[3], &[1.0, -2.5, 3.0])?)?;
-        assert_eq!((f.shape, f.data), (vec![3], NpyData::F32(vec![1.0, -2.5, 3.0])));
+        assert_eq!(
+            (f.shape, f.data),
+            (vec![3], NpyData::F32(vec![1.0, -2.5, 3.0]))
+        );
         assert!(decode(b"garbage").is_err());
         assert!(decode(&b[..b.len() - 1]).is_err(), "truncated body");
         assert!(encode_u8(&[2, 2], &[0; 3]).is_err());

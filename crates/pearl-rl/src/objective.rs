@@ -15,12 +15,16 @@ fn row_sq_norm(x: &Tensor) -> candle_core::Result<Tensor> {
 fn match_rows(mu: &Tensor, a: &Tensor, what: &str) -> anyhow::Result<Tensor> {
     let (n, b) = (a.dim(0)?, mu.dim(0)?);
     if mu.dims()[1..] != a.dims()[1..] {
-        anyhow::bail!("{what}: mean shape {:?} does not match action shape {:?}", mu.dims(), a.dims());
+        anyhow::bail!(
+            "{what}: mean shape {:?} does not match action shape {:?}",
+            mu.dims(),
+            a.dims()
+        );
     }
     if b == n {
         return Ok(mu.clone());
     }
-    if b == 0 || n % b != 0 {
+    if b == 0 || !n.is_multiple_of(b) {
         anyhow::bail!("{what}: {n} action rows are not a multiple of {b} mean rows");
     }
     repeat_branches(mu, n / b)
@@ -33,7 +37,12 @@ fn match_rows(mu: &Tensor, a: &Tensor, what: &str) -> anyhow::Result<Tensor> {
 ///
 /// Evaluated as the algebraically identical `(mu_new - mu_old) . (2a - mu_new - mu_old)`, which
 /// avoids cancelling two large squared norms of size ~`N_z sigma_k^2`.
-pub fn log_ratio(a: &Tensor, mu_new: &Tensor, mu_old: &Tensor, sigma_k: f64) -> anyhow::Result<Tensor> {
+pub fn log_ratio(
+    a: &Tensor,
+    mu_new: &Tensor,
+    mu_old: &Tensor,
+    sigma_k: f64,
+) -> anyhow::Result<Tensor> {
     if !(sigma_k.is_finite() && sigma_k > 0.0) {
         anyhow::bail!("log_ratio: sigma_k must be finite and > 0, got {sigma_k}");
     }
@@ -48,7 +57,12 @@ pub fn log_ratio(a: &Tensor, mu_new: &Tensor, mu_old: &Tensor, sigma_k: f64) -> 
 /// Paper App. B.5: `L = -E[min(rho A, clip(rho, 1 - eps, 1 + eps) A)]` over the branches with
 /// `mask = 1` (skipped groups excluded from the mean). `log_ratio`, `adv`, `mask`: `(N,)`.
 /// Returns the scalar loss and the clip fraction (share of used branches with `|rho - 1| > eps`).
-pub fn ppo_clip_loss(log_ratio: &Tensor, adv: &Tensor, mask: &Tensor, eps_clip: f64) -> anyhow::Result<(Tensor, f32)> {
+pub fn ppo_clip_loss(
+    log_ratio: &Tensor,
+    adv: &Tensor,
+    mask: &Tensor,
+    eps_clip: f64,
+) -> anyhow::Result<(Tensor, f32)> {
     let n = log_ratio.dims1()?;
     if adv.dims1()? != n || mask.dims1()? != n {
         anyhow::bail!(
@@ -76,13 +90,27 @@ pub fn ppo_clip_loss(log_ratio: &Tensor, adv: &Tensor, mask: &Tensor, eps_clip: 
     Ok((loss, frac as f32))
 }
 
-fn check_rounds(what: &str, mu: &[Tensor], mu_sft: &[Tensor], scal: &[(&str, &[f64])], n_z: usize) -> anyhow::Result<()> {
+fn check_rounds(
+    what: &str,
+    mu: &[Tensor],
+    mu_sft: &[Tensor],
+    scal: &[(&str, &[f64])],
+    n_z: usize,
+) -> anyhow::Result<()> {
     if mu.is_empty() || mu.len() != mu_sft.len() {
-        anyhow::bail!("{what}: {} policy means but {} SFT means (need one per round)", mu.len(), mu_sft.len());
+        anyhow::bail!(
+            "{what}: {} policy means but {} SFT means (need one per round)",
+            mu.len(),
+            mu_sft.len()
+        );
     }
     for (name, v) in scal {
         if v.len() != mu.len() {
-            anyhow::bail!("{what}: {} rounds but {} values of {name}", mu.len(), v.len());
+            anyhow::bail!(
+                "{what}: {} rounds but {} values of {name}",
+                mu.len(),
+                v.len()
+            );
         }
     }
     if n_z == 0 {
@@ -90,7 +118,11 @@ fn check_rounds(what: &str, mu: &[Tensor], mu_sft: &[Tensor], scal: &[(&str, &[f
     }
     for (k, (m, s)) in mu.iter().zip(mu_sft).enumerate() {
         if m.dims() != s.dims() {
-            anyhow::bail!("{what}: round {k} mean {:?} vs SFT mean {:?}", m.dims(), s.dims());
+            anyhow::bail!(
+                "{what}: round {k} mean {:?} vs SFT mean {:?}",
+                m.dims(),
+                s.dims()
+            );
         }
     }
     Ok(())
@@ -99,12 +131,20 @@ fn check_rounds(what: &str, mu: &[Tensor], mu_sft: &[Tensor], scal: &[(&str, &[f
 /// Paper App. B.6: `L_KL = sum_k ||mu_theta(x^base_k) - mu_SFT(x^base_k)||^2 / (2 sigma_k^2) / N_z`,
 /// `N_z = 8 D`. The paper writes it per sample and sums over rounds; we sum over rounds and take
 /// the mean over the batch. `mu[k]`, `mu_sft[k]`: base-path means of round `k`, `(B, 8, D)`.
-pub fn kl_guardrail(mu: &[Tensor], mu_sft: &[Tensor], sigma: &[f64], n_z: usize) -> anyhow::Result<Tensor> {
+pub fn kl_guardrail(
+    mu: &[Tensor],
+    mu_sft: &[Tensor],
+    sigma: &[f64],
+    n_z: usize,
+) -> anyhow::Result<Tensor> {
     check_rounds("kl_guardrail", mu, mu_sft, &[("sigma_k", sigma)], n_z)?;
     let mut total: Option<Tensor> = None;
     for k in 0..mu.len() {
         if !(sigma[k].is_finite() && sigma[k] > 0.0) {
-            anyhow::bail!("kl_guardrail: sigma_{k} must be finite and > 0, got {}", sigma[k]);
+            anyhow::bail!(
+                "kl_guardrail: sigma_{k} must be finite and > 0, got {}",
+                sigma[k]
+            );
         }
         let d = (&mu[k] - &mu_sft[k].detach())?;
         let term = (row_sq_norm(&d)?.mean_all()? / (2.0 * sigma[k] * sigma[k] * n_z as f64))?;
@@ -118,7 +158,13 @@ pub fn kl_guardrail(mu: &[Tensor], mu_sft: &[Tensor], sigma: &[f64], n_z: usize)
 
 /// Paper App. B.6: `L_edit = sum_k ||(u_k - u^SFT_k) / c_k||^2 / N_z` with `u_k = w_k mu_theta`,
 /// `u^SFT_k = w_k mu_SFT`; summed over rounds, mean over the batch (as [`kl_guardrail`]).
-pub fn edit_penalty(mu: &[Tensor], mu_sft: &[Tensor], w: &[f64], c: &[f64], n_z: usize) -> anyhow::Result<Tensor> {
+pub fn edit_penalty(
+    mu: &[Tensor],
+    mu_sft: &[Tensor],
+    w: &[f64],
+    c: &[f64],
+    n_z: usize,
+) -> anyhow::Result<Tensor> {
     check_rounds("edit_penalty", mu, mu_sft, &[("w_k", w), ("c_k", c)], n_z)?;
     let mut total: Option<Tensor> = None;
     for k in 0..mu.len() {
@@ -138,7 +184,11 @@ pub fn edit_penalty(mu: &[Tensor], mu_sft: &[Tensor], w: &[f64], c: &[f64], n_z:
 /// Table 7 diagnostic: normalised write-back magnitude `RMS((u_k - u^SFT_k) / c_k)` of a round.
 pub fn edit_rms_diag(u: &Tensor, u_sft: &Tensor, c_k: f64) -> anyhow::Result<f32> {
     if u.dims() != u_sft.dims() {
-        anyhow::bail!("edit_rms_diag: u {:?} vs u_sft {:?}", u.dims(), u_sft.dims());
+        anyhow::bail!(
+            "edit_rms_diag: u {:?} vs u_sft {:?}",
+            u.dims(),
+            u_sft.dims()
+        );
     }
     let d = ((u - u_sft)? / c_k)?;
     Ok(crate::mdp::rms(&d)? as f32)
@@ -146,7 +196,13 @@ pub fn edit_rms_diag(u: &Tensor, u_sft: &Tensor, c_k: f64) -> anyhow::Result<f32
 
 /// Paper App. B.6: `L = L_CRG-PRL + lambda_KL L_KL + lambda_edit L_edit + lambda_act L^BC_act`.
 /// `bc` is the action loss through the frozen action head on `z^base_K`, computed by the caller.
-pub fn total_loss(crg: &Tensor, kl: &Tensor, edit: &Tensor, bc: &Tensor, cfg: &RlConfig) -> anyhow::Result<Tensor> {
+pub fn total_loss(
+    crg: &Tensor,
+    kl: &Tensor,
+    edit: &Tensor,
+    bc: &Tensor,
+    cfg: &RlConfig,
+) -> anyhow::Result<Tensor> {
     let l = (crg + (kl * cfg.lambda_kl)?)?;
     let l = (l + (edit * cfg.lambda_edit)?)?;
     Ok((l + (bc * cfg.lambda_act)?)?)
@@ -187,10 +243,17 @@ mod tests {
         let ov = mu_old.flatten_from(1)?.to_vec2::<f64>()?;
         for r in 0..b * m {
             let want = gauss_logpdf(&av[r], &nv[r / m], s) - gauss_logpdf(&av[r], &ov[r / m], s);
-            assert!((lr[r] - want).abs() < 1e-9 * want.abs().max(1.0), "row {r}: {} vs {want}", lr[r]);
+            assert!(
+                (lr[r] - want).abs() < 1e-9 * want.abs().max(1.0),
+                "row {r}: {} vs {want}",
+                lr[r]
+            );
         }
         // Same mean, ratio 1.
-        let z = log_ratio(&a, &mu_old, &mu_old, s)?.abs()?.max_all()?.to_scalar::<f64>()?;
+        let z = log_ratio(&a, &mu_old, &mu_old, s)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f64>()?;
         assert_eq!(z, 0.0);
         // Hand example: D = 1 token of 1 dim, a = 1, old = 0, new = 0.5, sigma = 1:
         // (1 - 0.25) / 2 = 0.375.
@@ -212,11 +275,21 @@ mod tests {
         // min terms: min(1.5, 1.2) = 1.2; min(0.5, 0.8) = 0.5; min(-1.1, -1.1) = -1.1.
         let want = -(1.2 + 0.5 - 1.1) / 3.0;
         assert!((loss.to_scalar::<f64>()? - want).abs() < 1e-12);
-        assert!((frac - 2.0 / 3.0).abs() < 1e-6, "rho 1.5 and 0.5 are outside [0.8, 1.2]");
+        assert!(
+            (frac - 2.0 / 3.0).abs() < 1e-6,
+            "rho 1.5 and 0.5 are outside [0.8, 1.2]"
+        );
         // d loss / d log rho: clipped entry -> 0; 0.5 (unclipped branch of the min) -> -rho A / 3.
-        let g = loss.backward()?.get(lr.as_tensor()).expect("grad").to_vec1::<f64>()?;
+        let g = loss
+            .backward()?
+            .get(lr.as_tensor())
+            .expect("grad")
+            .to_vec1::<f64>()?;
         assert!(g[0].abs() < 1e-12 && g[3].abs() < 1e-12, "{g:?}");
-        assert!((g[1] + 0.5 / 3.0).abs() < 1e-12 && (g[2] - 1.1 / 3.0).abs() < 1e-12, "{g:?}");
+        assert!(
+            (g[1] + 0.5 / 3.0).abs() < 1e-12 && (g[2] - 1.1 / 3.0).abs() < 1e-12,
+            "{g:?}"
+        );
         // Everything masked: zero loss, zero clip fraction.
         let (l0, f0) = ppo_clip_loss(lr.as_tensor(), &adv, &mask.zeros_like()?, 0.2)?;
         assert_eq!((l0.to_scalar::<f64>()?, f0), (0.0, 0.0));
@@ -245,9 +318,19 @@ mod tests {
         // (w / c)^2 = 4 -> 4 * 2.5 / 8 = 1.25
         assert!((ed.to_scalar::<f64>()? - 1.25).abs() < 1e-12);
         // Gradient of KL wrt mu0 entry (1, 5): d/dx [x^2 / 2 / (2 s^2 N_z)] = x / (2 s^2 N_z) = 0.5.
-        let g = kl.backward()?.get(mu0.as_tensor()).expect("grad").flatten_all()?.to_vec1::<f64>()?;
+        let g = kl
+            .backward()?
+            .get(mu0.as_tensor())
+            .expect("grad")
+            .flatten_all()?
+            .to_vec1::<f64>()?;
         assert!((g[13] - 0.5).abs() < 1e-12 && g[0] == 0.0);
-        let g = ed.backward()?.get(mu0.as_tensor()).expect("grad").flatten_all()?.to_vec1::<f64>()?;
+        let g = ed
+            .backward()?
+            .get(mu0.as_tensor())
+            .expect("grad")
+            .flatten_all()?
+            .to_vec1::<f64>()?;
         // d/dx [4 x^2 / 2 / 8] = x / 2 = 1 at x = 2.
         assert!((g[13] - 1.0).abs() < 1e-12);
         // Diagnostic: u - u_sft = w * mu0 = 0.2 * [.., 1, .., 2, ..] over 16 entries, / c = 0.1.
@@ -256,7 +339,13 @@ mod tests {
         assert!((r as f64 - (20.0f64 / 16.0).sqrt()).abs() < 1e-6, "{r}");
         // Total objective weights (Table 7).
         let one = Tensor::new(1.0f64, &dev)?;
-        let tl = total_loss(&one, &(&one * 2.0)?, &(&one * 3.0)?, &(&one * 4.0)?, &RlConfig::paper())?;
+        let tl = total_loss(
+            &one,
+            &(&one * 2.0)?,
+            &(&one * 3.0)?,
+            &(&one * 4.0)?,
+            &RlConfig::paper(),
+        )?;
         assert!((tl.to_scalar::<f64>()? - (1.0 + 0.2 + 0.03 + 0.4)).abs() < 1e-12);
         assert!(kl_guardrail(&mu, &sfts[..1], &[0.5, 0.1], n_z).is_err());
         assert!(edit_penalty(&mu, &sfts, &[0.2], &[0.1, 0.1], n_z).is_err());

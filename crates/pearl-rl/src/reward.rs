@@ -14,7 +14,11 @@ pub struct FrameRgb {
 impl FrameRgb {
     /// Checked constructor: `data.len()` must be `height * width * 3`.
     pub fn new(width: usize, height: usize, data: Vec<u8>) -> anyhow::Result<Self> {
-        let f = Self { width, height, data };
+        let f = Self {
+            width,
+            height,
+            data,
+        };
         f.check()?;
         Ok(f)
     }
@@ -52,7 +56,11 @@ pub struct FrameScores {
 /// (paper: Robometer-4B). `frames[s]` are the ordered frames of sample `s`, `instructions[s]`
 /// its instruction; the result has one [`FrameScores`] per sample, one entry per frame.
 pub trait RewardScorer: Send + Sync {
-    fn score(&self, frames: &[Vec<FrameRgb>], instructions: &[String]) -> anyhow::Result<Vec<FrameScores>>;
+    fn score(
+        &self,
+        frames: &[Vec<FrameRgb>],
+        instructions: &[String],
+    ) -> anyhow::Result<Vec<FrameScores>>;
 }
 
 /// Paper App. B.3: `r_k = p^prog_{H_judge} + lambda_succ p^succ_{H_judge}` (final retained frame).
@@ -62,7 +70,11 @@ pub fn process_reward(progress_final: f32, success_final: f32, lambda_succ: f64)
 
 /// [`process_reward`] of each scored sample, reading its frame `h_judge - 1` (the final retained
 /// one). Errors on a sample with fewer frames or non-finite scores.
-pub fn process_rewards(scores: &[FrameScores], h_judge: usize, lambda_succ: f64) -> anyhow::Result<Vec<f32>> {
+pub fn process_rewards(
+    scores: &[FrameScores],
+    h_judge: usize,
+    lambda_succ: f64,
+) -> anyhow::Result<Vec<f32>> {
     if h_judge == 0 {
         anyhow::bail!("process_rewards: h_judge must be >= 1");
     }
@@ -118,7 +130,9 @@ mod tests {
         assert!((process_reward(0.7, 0.5, 0.2) - 0.8).abs() < 1e-6);
         assert_eq!(wm_calls_per_sample(4, 8, 3), 100);
         assert_eq!(wm_calls_per_sample(1, 1, 1), 2);
-        let idx: Vec<usize> = (0..4).map(|k| reward_beta_index(k, 4)).collect::<anyhow::Result<_>>()?;
+        let idx: Vec<usize> = (0..4)
+            .map(|k| reward_beta_index(k, 4))
+            .collect::<anyhow::Result<_>>()?;
         assert_eq!(idx, vec![1, 2, 3, 3]);
         assert_eq!(reward_beta_index(0, 1)?, 0);
         assert!(reward_beta_index(4, 4).is_err());
@@ -129,13 +143,25 @@ mod tests {
     #[test]
     fn rewards_read_the_final_retained_frame() -> anyhow::Result<()> {
         let s = vec![
-            FrameScores { progress: vec![0.1, 0.2, 0.9], success: vec![0.0, 0.0, 1.0] },
-            FrameScores { progress: vec![0.3, 0.3, 0.4], success: vec![0.0, 0.5, 0.25] },
+            FrameScores {
+                progress: vec![0.1, 0.2, 0.9],
+                success: vec![0.0, 0.0, 1.0],
+            },
+            FrameScores {
+                progress: vec![0.3, 0.3, 0.4],
+                success: vec![0.0, 0.5, 0.25],
+            },
         ];
         let r = process_rewards(&s, 3, 0.2)?;
-        assert!((r[0] - 1.1).abs() < 1e-6 && (r[1] - 0.45).abs() < 1e-6, "{r:?}");
+        assert!(
+            (r[0] - 1.1).abs() < 1e-6 && (r[1] - 0.45).abs() < 1e-6,
+            "{r:?}"
+        );
         assert!(process_rewards(&s, 4, 0.2).is_err());
-        let bad = vec![FrameScores { progress: vec![f32::NAN], success: vec![0.0] }];
+        let bad = vec![FrameScores {
+            progress: vec![f32::NAN],
+            success: vec![0.0],
+        }];
         assert!(process_rewards(&bad, 1, 0.2).is_err());
         assert!(FrameRgb::new(2, 2, vec![0; 11]).is_err());
         Ok(())

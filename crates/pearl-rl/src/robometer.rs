@@ -66,7 +66,9 @@ pub struct RobometerClient {
 
 impl std::fmt::Debug for RobometerClient {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("RobometerClient").field("cfg", &self.cfg).finish()
+        f.debug_struct("RobometerClient")
+            .field("cfg", &self.cfg)
+            .finish()
     }
 }
 
@@ -114,7 +116,10 @@ impl RobometerClient {
                     || std::error::Error::source(&t)
                         .and_then(|s| s.downcast_ref::<std::io::Error>())
                         .is_some_and(|e| {
-                            matches!(e.kind(), std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock)
+                            matches!(
+                                e.kind(),
+                                std::io::ErrorKind::TimedOut | std::io::ErrorKind::WouldBlock
+                            )
                         });
                 if timed_out {
                     anyhow::bail!(
@@ -138,8 +143,9 @@ impl RobometerClient {
     pub fn health(&self) -> anyhow::Result<Health> {
         let url = self.url("/health");
         let text = self.body(&url, self.agent.get(&url).call())?;
-        let h: Health = serde_json::from_str(&text)
-            .map_err(|e| anyhow::anyhow!("Robometer server {url}: malformed /health JSON ({e}): {text}"))?;
+        let h: Health = serde_json::from_str(&text).map_err(|e| {
+            anyhow::anyhow!("Robometer server {url}: malformed /health JSON ({e}): {text}")
+        })?;
         if h.status != "healthy" {
             anyhow::bail!("Robometer server {url} reports status `{}`", h.status);
         }
@@ -147,20 +153,34 @@ impl RobometerClient {
     }
 
     /// `POST /evaluate_batch_npy` for progress samples; per-frame progress and success.
-    pub fn evaluate(&self, frames: &[Vec<FrameRgb>], instructions: &[String]) -> anyhow::Result<Vec<FrameScores>> {
+    pub fn evaluate(
+        &self,
+        frames: &[Vec<FrameRgb>],
+        instructions: &[String],
+    ) -> anyhow::Result<Vec<FrameScores>> {
         if frames.len() != instructions.len() {
-            anyhow::bail!("Robometer: {} frame sequences but {} instructions", frames.len(), instructions.len());
+            anyhow::bail!(
+                "Robometer: {} frame sequences but {} instructions",
+                frames.len(),
+                instructions.len()
+            );
         }
         if frames.is_empty() {
             return Ok(vec![]);
         }
-        let boundary = format!("pearl-robometer-{:016x}", pearl_nn::rng::fnv1a(instructions.join("|").as_bytes()));
+        let boundary = format!(
+            "pearl-robometer-{:016x}",
+            pearl_nn::rng::fnv1a(instructions.join("|").as_bytes())
+        );
         let body = build_multipart(frames, instructions, self.cfg.use_frame_steps, &boundary)?;
         let url = self.url("/evaluate_batch_npy");
         let r = self
             .agent
             .post(&url)
-            .set("Content-Type", &format!("multipart/form-data; boundary={boundary}"))
+            .set(
+                "Content-Type",
+                &format!("multipart/form-data; boundary={boundary}"),
+            )
             .send_bytes(&body);
         let text = self.body(&url, r)?;
         let lens: Vec<usize> = frames.iter().map(Vec::len).collect();
@@ -169,7 +189,11 @@ impl RobometerClient {
 }
 
 impl RewardScorer for RobometerClient {
-    fn score(&self, frames: &[Vec<FrameRgb>], instructions: &[String]) -> anyhow::Result<Vec<FrameScores>> {
+    fn score(
+        &self,
+        frames: &[Vec<FrameRgb>],
+        instructions: &[String],
+    ) -> anyhow::Result<Vec<FrameScores>> {
         self.evaluate(frames, instructions)
     }
 }
@@ -182,9 +206,14 @@ fn frames_npy(s: usize, frames: &[FrameRgb]) -> anyhow::Result<(Vec<usize>, Vec<
     let (w, h) = (first.width, first.height);
     let mut data = Vec::with_capacity(frames.len() * w * h * 3);
     for (t, f) in frames.iter().enumerate() {
-        f.check().map_err(|e| anyhow::anyhow!("Robometer: sample {s} frame {t}: {e}"))?;
+        f.check()
+            .map_err(|e| anyhow::anyhow!("Robometer: sample {s} frame {t}: {e}"))?;
         if (f.width, f.height) != (w, h) {
-            anyhow::bail!("Robometer: sample {s} frame {t} is {}x{}, frame 0 is {w}x{h}", f.width, f.height);
+            anyhow::bail!(
+                "Robometer: sample {s} frame {t} is {}x{}, frame 0 is {w}x{h}",
+                f.width,
+                f.height
+            );
         }
         data.extend_from_slice(&f.data);
     }
@@ -202,7 +231,10 @@ pub fn build_multipart(
 ) -> anyhow::Result<Vec<u8>> {
     let mut body = Vec::new();
     let text_part = |body: &mut Vec<u8>, name: &str, value: &str| {
-        body.extend_from_slice(format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n").as_bytes());
+        body.extend_from_slice(
+            format!("--{boundary}\r\nContent-Disposition: form-data; name=\"{name}\"\r\n\r\n")
+                .as_bytes(),
+        );
         body.extend_from_slice(value.as_bytes());
         body.extend_from_slice(b"\r\n");
     };
@@ -230,7 +262,11 @@ pub fn build_multipart(
         });
         text_part(&mut body, &format!("sample_{i}"), &sample.to_string());
     }
-    text_part(&mut body, "use_frame_steps", if use_frame_steps { "true" } else { "false" });
+    text_part(
+        &mut body,
+        "use_frame_steps",
+        if use_frame_steps { "true" } else { "false" },
+    );
     body.extend_from_slice(format!("--{boundary}--\r\n").as_bytes());
     Ok(body)
 }
@@ -309,11 +345,24 @@ mod tests {
         let s = parse_reply(ok, &[2, 2])?;
         assert_eq!(s[1].progress, vec![0.3, 0.4]);
         assert_eq!(s[1].success, vec![0.5, 0.25]);
-        assert!(parse_reply(ok, &[2, 3]).unwrap_err().to_string().contains("has 2 frames, sent 3"));
-        assert!(parse_reply(ok, &[2]).unwrap_err().to_string().contains("2 samples"));
-        assert!(parse_reply("{not json", &[1]).unwrap_err().to_string().contains("malformed JSON"));
-        let no_succ = r#"{"outputs_progress": {"progress_pred": [[0.1]]}, "outputs_success": null}"#;
-        assert!(parse_reply(no_succ, &[1]).unwrap_err().to_string().contains("success head"));
+        assert!(parse_reply(ok, &[2, 3])
+            .unwrap_err()
+            .to_string()
+            .contains("has 2 frames, sent 3"));
+        assert!(parse_reply(ok, &[2])
+            .unwrap_err()
+            .to_string()
+            .contains("2 samples"));
+        assert!(parse_reply("{not json", &[1])
+            .unwrap_err()
+            .to_string()
+            .contains("malformed JSON"));
+        let no_succ =
+            r#"{"outputs_progress": {"progress_pred": [[0.1]]}, "outputs_success": null}"#;
+        assert!(parse_reply(no_succ, &[1])
+            .unwrap_err()
+            .to_string()
+            .contains("success head"));
         let bad = r#"{"outputs_progress": {"progress_pred": [["x"]]}, "outputs_success": {"success_probs": [[0.1]]}}"#;
         assert!(parse_reply(bad, &[1]).is_err());
         Ok(())
@@ -324,16 +373,28 @@ mod tests {
         let f = FrameRgb::new(2, 1, vec![1, 2, 3, 4, 5, 6])?;
         let body = build_multipart(&[vec![f.clone(), f]], &["pick it".into()], false, "BND")?;
         let text = String::from_utf8_lossy(&body);
-        assert!(text.contains("name=\"sample_0_trajectory_frames\"; filename=\"sample_0_trajectory_frames.npy\""));
+        assert!(text.contains(
+            "name=\"sample_0_trajectory_frames\"; filename=\"sample_0_trajectory_frames.npy\""
+        ));
         assert!(text.contains(r#""frames":{"__numpy_file__":"sample_0_trajectory_frames"}"#));
         assert!(text.contains(r#""frames_shape":[2,1,2,3]"#));
         assert!(text.contains("name=\"use_frame_steps\"\r\n\r\nfalse\r\n"));
         assert!(text.ends_with("--BND--\r\n"));
         let g = FrameRgb::new(1, 1, vec![0, 0, 0])?;
         let f = FrameRgb::new(2, 1, vec![0; 6])?;
-        assert!(build_multipart(&[vec![f, g]], &["x".into()], false, "B").is_err(), "mixed sizes");
-        assert!(build_multipart(&[vec![]], &["x".into()], false, "B").is_err(), "no frames");
-        assert!(RobometerClient::new(RobometerConfig { url: "ftp://x".into(), ..Default::default() }).is_err());
+        assert!(
+            build_multipart(&[vec![f, g]], &["x".into()], false, "B").is_err(),
+            "mixed sizes"
+        );
+        assert!(
+            build_multipart(&[vec![]], &["x".into()], false, "B").is_err(),
+            "no frames"
+        );
+        assert!(RobometerClient::new(RobometerConfig {
+            url: "ftp://x".into(),
+            ..Default::default()
+        })
+        .is_err());
         Ok(())
     }
 }

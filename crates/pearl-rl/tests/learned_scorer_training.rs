@@ -23,7 +23,11 @@ fn square_frame(x: usize, y: usize, rng: &mut Rng) -> FrameRgb {
         for px in 0..S {
             let inside = (x..x + SQ).contains(&px) && (y..y + SQ).contains(&py);
             for c in 0..3 {
-                let base = if inside { 230.0 } else { 30.0 + 10.0 * c as f32 };
+                let base = if inside {
+                    230.0
+                } else {
+                    30.0 + 10.0 * c as f32
+                };
                 let v = base + 12.0 * (rng.uniform_f32() - 0.5);
                 d[(py * S + px) * 3 + c] = v.clamp(0.0, 255.0) as u8;
             }
@@ -35,9 +39,18 @@ fn square_frame(x: usize, y: usize, rng: &mut Rng) -> FrameRgb {
 fn episode(task: &str, rng: &mut Rng) -> Episode {
     let other = rng.below(S - SQ + 1);
     let frames = (0..LEN)
-        .map(|t| if task == RIGHT { square_frame(t, other, rng) } else { square_frame(other, t, rng) })
+        .map(|t| {
+            if task == RIGHT {
+                square_frame(t, other, rng)
+            } else {
+                square_frame(other, t, rng)
+            }
+        })
         .collect();
-    Episode { task: task.into(), frames }
+    Episode {
+        task: task.into(),
+        frames,
+    }
 }
 
 #[test]
@@ -45,39 +58,48 @@ fn training_cuts_the_loss_and_ranks_forward_above_reversed() -> anyhow::Result<(
     let t0 = std::time::Instant::now();
     let dev = Device::Cpu;
     let mut rng = Rng::new(17);
-    let train: Vec<Episode> = (0..16).map(|i| episode(if i % 2 == 0 { RIGHT } else { DOWN }, &mut rng)).collect();
-    let held: Vec<Episode> = (0..8).map(|i| episode(if i % 2 == 0 { RIGHT } else { DOWN }, &mut rng)).collect();
+    let train: Vec<Episode> = (0..16)
+        .map(|i| episode(if i % 2 == 0 { RIGHT } else { DOWN }, &mut rng))
+        .collect();
+    let held: Vec<Episode> = (0..8)
+        .map(|i| episode(if i % 2 == 0 { RIGHT } else { DOWN }, &mut rng))
+        .collect();
     let cfg = RecipeConfig::default();
 
     let store = ParamStore::all_trainable(5);
     let model = LearnedScorer::new(LearnedScorerConfig::small(), store.vb(DType::F32, &dev))?;
     let vars = store.vars().into_iter().map(|(_, v)| v).collect();
-    let mut opt = AdamW::new(vars, ParamsAdamW { lr: 3e-3, weight_decay: 0.0, ..Default::default() })?;
+    let mut opt = AdamW::new(
+        vars,
+        ParamsAdamW {
+            lr: 5e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
 
     let eval = model.batch(&sample_batch(&held, 128, &cfg, &mut Rng::new(99))?)?;
     let before = model.batch_loss(&eval)?;
-    let (mut tb, mut tf, mut tt) = (0.0, 0.0, 0.0);
-    let steps: usize = std::env::var("PEARL_STEPS").ok().and_then(|v| v.parse().ok()).unwrap_or(300);
-    for step in 0..steps {
-        if step % 100 == 0 { let l = model.batch_loss(&eval)?; eprintln!("step {step}: {:.4} {:.4}", l.progress_mse, l.success_bce); }
-        let a = std::time::Instant::now();
+    for _ in 0..300 {
         let b = model.batch(&sample_batch(&train, 32, &cfg, &mut rng)?)?;
-        tb += a.elapsed().as_secs_f64();
-        let a = std::time::Instant::now();
-        let l = model.batch_loss(&b)?;
-        tf += a.elapsed().as_secs_f64();
-        let a = std::time::Instant::now();
-        opt.backward_step(&l.total)?;
-        tt += a.elapsed().as_secs_f64();
+        model.train_step(&mut opt, &b)?;
     }
-    eprintln!("batch {tb:.2}s fwd {tf:.2}s bwd+step {tt:.2}s");
     let after = model.batch_loss(&eval)?;
-    let (lb, la) = (before.total.to_scalar::<f32>()?, after.total.to_scalar::<f32>()?);
+    let (lb, la) = (
+        before.total.to_scalar::<f32>()?,
+        after.total.to_scalar::<f32>()?,
+    );
     eprintln!(
         "held-out loss {lb:.4} -> {la:.4} (progress MSE {:.4} -> {:.4}, success BCE {:.4} -> {:.4}); {:?}",
         before.progress_mse, after.progress_mse, before.success_bce, after.success_bce, t0.elapsed()
     );
     assert!(la < 0.5 * lb, "loss {lb} -> {la}");
+    assert!(
+        after.progress_mse < 0.7 * before.progress_mse,
+        "progress MSE {} -> {}",
+        before.progress_mse,
+        after.progress_mse
+    );
 
     // Process reward (final frame progress + 0.2 success) of forward vs reversed windows of
     // the same frames, on held-out episodes.
@@ -94,7 +116,11 @@ fn training_cuts_the_loss_and_ranks_forward_above_reversed() -> anyhow::Result<(
             let wrong = if held[e].task == RIGHT { DOWN } else { RIGHT };
             let s = model.score(
                 &[fwd.frames.clone(), rev, fwd.frames.clone()],
-                &[fwd.instruction.clone(), fwd.instruction.clone(), wrong.to_string()],
+                &[
+                    fwd.instruction.clone(),
+                    fwd.instruction.clone(),
+                    wrong.to_string(),
+                ],
             )?;
             let r = process_rewards(&s, 3, 0.2)?;
             wins += usize::from(r[0] > r[1]);
@@ -109,6 +135,9 @@ fn training_cuts_the_loss_and_ranks_forward_above_reversed() -> anyhow::Result<(
         swapped / total as f32
     );
     assert!(wins as f32 >= 0.9 * total as f32, "{wins}/{total}");
-    assert!(own > swapped + 0.1 * total as f32, "instruction matters: {own} vs {swapped}");
+    assert!(
+        own > swapped + 0.1 * total as f32,
+        "instruction matters: {own} vs {swapped}"
+    );
     Ok(())
 }

@@ -43,10 +43,16 @@ fn spawn(mode: Mode) -> Server {
     let (tx, rx) = mpsc::channel();
     let (stop_tx, stop_rx) = tokio::sync::oneshot::channel::<()>();
     std::thread::spawn(move || {
-        let rt = tokio::runtime::Builder::new_current_thread().enable_all().build().expect("runtime");
+        let rt = tokio::runtime::Builder::new_current_thread()
+            .enable_all()
+            .build()
+            .expect("runtime");
         rt.block_on(async move {
-            let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
-            tx.send(listener.local_addr().expect("addr").port()).expect("port");
+            let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+                .await
+                .expect("bind");
+            tx.send(listener.local_addr().expect("addr").port())
+                .expect("port");
             let app = Router::new()
                 .route("/health", get(health))
                 .route("/evaluate_batch_npy", post(evaluate))
@@ -58,12 +64,21 @@ fn spawn(mode: Mode) -> Server {
                 .await;
         });
     });
-    let port = rx.recv_timeout(Duration::from_secs(5)).expect("server start");
-    Server { url: format!("http://127.0.0.1:{port}"), stop: Some(stop_tx) }
+    let port = rx
+        .recv_timeout(Duration::from_secs(5))
+        .expect("server start");
+    Server {
+        url: format!("http://127.0.0.1:{port}"),
+        stop: Some(stop_tx),
+    }
 }
 
 async fn health(State(mode): State<Mode>) -> Json<Value> {
-    let status = if matches!(mode, Mode::Unhealthy) { "loading" } else { "healthy" };
+    let status = if matches!(mode, Mode::Unhealthy) {
+        "loading"
+    } else {
+        "healthy"
+    };
     Json(json!({"status": status, "available_gpus": 1, "total_gpus": 1}))
 }
 
@@ -122,10 +137,17 @@ async fn evaluate(State(mode): State<Mode>, mut mp: Multipart) -> Response {
         };
         let shape: Vec<usize> = traj["frames_shape"]
             .as_array()
-            .map(|a| a.iter().filter_map(|x| x.as_u64().map(|x| x as usize)).collect())
+            .map(|a| {
+                a.iter()
+                    .filter_map(|x| x.as_u64().map(|x| x as usize))
+                    .collect()
+            })
             .unwrap_or_default();
         if shape != arr.shape || shape.len() != 4 || shape[3] != 3 {
-            return bad(format!("sample_{i}: frames_shape {shape:?} vs array {:?}", arr.shape));
+            return bad(format!(
+                "sample_{i}: frames_shape {shape:?} vs array {:?}",
+                arr.shape
+            ));
         }
         if traj["metadata"]["subsequence_length"].as_u64() != Some(shape[0] as u64) {
             return bad(format!("sample_{i}: subsequence_length"));
@@ -147,7 +169,9 @@ async fn evaluate(State(mode): State<Mode>, mut mp: Multipart) -> Response {
         success.push(q);
     }
     match mode {
-        Mode::Status500 => return (StatusCode::INTERNAL_SERVER_ERROR, "CUDA out of memory").into_response(),
+        Mode::Status500 => {
+            return (StatusCode::INTERNAL_SERVER_ERROR, "CUDA out of memory").into_response()
+        }
         Mode::Malformed => return (StatusCode::OK, "{\"outputs_progress\": [").into_response(),
         Mode::Slow => tokio::time::sleep(Duration::from_millis(1500)).await,
         _ => {}
@@ -181,8 +205,14 @@ fn frame(red: u8) -> FrameRgb {
 
 fn batch() -> (Vec<Vec<FrameRgb>>, Vec<String>) {
     (
-        vec![vec![frame(0), frame(51), frame(255)], vec![frame(102), frame(102), frame(204)]],
-        vec!["put the bowl on the plate".into(), "done: close the drawer".into()],
+        vec![
+            vec![frame(0), frame(51), frame(255)],
+            vec![frame(102), frame(102), frame(204)],
+        ],
+        vec![
+            "put the bowl on the plate".into(),
+            "done: close the drawer".into(),
+        ],
     )
 }
 
@@ -196,14 +226,17 @@ fn scores_a_batch_through_the_npy_endpoint() -> anyhow::Result<()> {
     assert_eq!(s.len(), 2);
     let want = [[0.0, 0.2, 1.0], [0.4, 0.4, 0.8]];
     for (b, w) in want.iter().enumerate() {
-        for h in 0..3 {
-            assert!((s[b].progress[h] - w[h]).abs() < 1e-6, "{s:?}");
+        for (got, want) in s[b].progress.iter().zip(w) {
+            assert!((got - want).abs() < 1e-6, "{s:?}");
         }
     }
     assert_eq!(s[0].success, vec![0.1; 3]);
     assert_eq!(s[1].success, vec![0.9; 3]);
     let r = pearl_rl::reward::process_rewards(&s, 3, 0.2)?;
-    assert!((r[0] - 1.02).abs() < 1e-6 && (r[1] - 0.98).abs() < 1e-6, "{r:?}");
+    assert!(
+        (r[0] - 1.02).abs() < 1e-6 && (r[1] - 0.98).abs() < 1e-6,
+        "{r:?}"
+    );
     assert!(c.score(&[], &[])?.is_empty());
     assert!(c.score(&frames, &instr[..1]).is_err());
     Ok(())
@@ -219,15 +252,21 @@ fn server_errors_are_reported_clearly() -> anyhow::Result<()> {
     ];
     for (mode, want) in cases {
         let srv = spawn(mode);
-        let err = client(&srv.url, 5.0).score(&frames, &instr).unwrap_err().to_string();
+        let err = client(&srv.url, 5.0)
+            .score(&frames, &instr)
+            .unwrap_err()
+            .to_string();
         assert!(err.contains(want), "{mode:?}: {err}");
     }
     let srv = spawn(Mode::Unhealthy);
     let err = client(&srv.url, 5.0).health().unwrap_err().to_string();
     assert!(err.contains("loading"), "{err}");
-    // A bad request (frames the server cannot parse) comes back as the server's 422 text.
+    // A wrong path: the status code is named.
     let srv = spawn(Mode::Ok);
-    let err = client(&format!("{}/nope", srv.url), 5.0).health().unwrap_err().to_string();
+    let err = client(&format!("{}/nope", srv.url), 5.0)
+        .health()
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("HTTP 404"), "{err}");
     Ok(())
 }
@@ -237,12 +276,23 @@ fn timeout_and_connection_refused() -> anyhow::Result<()> {
     let (frames, instr) = batch();
     let srv = spawn(Mode::Slow);
     let t0 = std::time::Instant::now();
-    let err = client(&srv.url, 0.3).score(&frames, &instr).unwrap_err().to_string();
+    let err = client(&srv.url, 0.3)
+        .score(&frames, &instr)
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("timed out"), "{err}");
-    assert!(t0.elapsed() < Duration::from_millis(1400), "gave up at the timeout");
+    assert!(
+        t0.elapsed() < Duration::from_millis(1400),
+        "gave up at the timeout"
+    );
     // A port nobody listens on.
-    let port = std::net::TcpListener::bind("127.0.0.1:0")?.local_addr()?.port();
-    let err = client(&format!("http://127.0.0.1:{port}"), 1.0).health().unwrap_err().to_string();
+    let port = std::net::TcpListener::bind("127.0.0.1:0")?
+        .local_addr()?
+        .port();
+    let err = client(&format!("http://127.0.0.1:{port}"), 1.0)
+        .health()
+        .unwrap_err()
+        .to_string();
     assert!(err.contains("cannot connect"), "{err}");
     Ok(())
 }

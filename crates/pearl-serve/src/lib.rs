@@ -89,3 +89,33 @@ impl ServerConfig {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn config_validation() {
+        assert!(ServerConfig::default().validate().is_ok());
+        for bad in [
+            ServerConfig {
+                max_batch: 0,
+                ..Default::default()
+            },
+            ServerConfig {
+                max_request_bytes: 10,
+                ..Default::default()
+            },
+            ServerConfig {
+                idle_timeout: Duration::ZERO,
+                ..Default::default()
+            },
+            ServerConfig {
+                max_queue: 0,
+                ..Default::default()
+            },
+        ] {
+            assert!(bad.validate().is_err(), "{bad:?}");
+        }
+    }
+}

@@ -21,6 +21,8 @@ use tokio::sync::{mpsc, oneshot, watch, Semaphore};
 
 use crate::batcher::{Batcher, JobOutput, Stats};
 use crate::error::{BadRequest, ServeError};
+#[cfg(test)]
+use crate::msgpack::Value;
 use crate::msgpack::{self, DecodeLimits, Encoder};
 use crate::obs::{self, History, ParseLimits};
 use crate::types::{PolicyRunner, ServerMetadata};
@@ -58,28 +60,35 @@ impl AppState {
         }
     }
 
-    /// Runs `f` on the history of HTTP session `id`, creating it (and evicting the least
-    /// recently used one beyond `max_sessions`).
+    /// Runs `f` on the history of HTTP session `id`.
     fn with_session<T>(&self, id: &str, f: impl FnOnce(&mut History) -> T) -> T {
         let mut s = self.sessions.lock().unwrap_or_else(|p| p.into_inner());
-        s.clock += 1;
-        let now = s.clock;
-        if !s.map.contains_key(id) && s.map.len() >= self.cfg.max_sessions {
-            if let Some(oldest) = s
+        f(s.get(id, self.cfg.max_sessions, self.meta.history))
+    }
+}
+
+impl Sessions {
+    /// The history of session `id`, created on first use; beyond `max` sessions the least
+    /// recently used one is forgotten.
+    fn get(&mut self, id: &str, max: usize, steps: usize) -> &mut History {
+        self.clock += 1;
+        let now = self.clock;
+        if !self.map.contains_key(id) && self.map.len() >= max {
+            if let Some(oldest) = self
                 .map
                 .iter()
                 .min_by_key(|(_, (_, t))| *t)
                 .map(|(k, _)| k.clone())
             {
-                s.map.remove(&oldest);
+                self.map.remove(&oldest);
             }
         }
-        let entry = s
+        let entry = self
             .map
             .entry(id.to_string())
-            .or_insert_with(|| (History::new(self.meta.history), now));
+            .or_insert_with(|| (History::new(steps), now));
         entry.1 = now;
-        f(&mut entry.0)
+        &mut entry.0
     }
 }
 
@@ -640,4 +649,45 @@ pub fn spawn(
         stop: Some(tx),
         join,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn sessions_evict_least_recently_used() {
+        let mut s = Sessions {
+            map: HashMap::new(),
+            clock: 0,
+        };
+        s.get("a", 2, 3).step(&[1.0], None);
+        s.get("b", 2, 3).step(&[2.0], None);
+        s.get("a", 2, 3); // touch a: b is now the oldest
+        s.get("c", 2, 3).step(&[3.0], None);
+        assert_eq!(s.map.len(), 2);
+        assert!(s.map.contains_key("a") && s.map.contains_key("c"));
+        assert_eq!(s.get("a", 2, 3).len(), 3);
+        assert!(s.get("b", 2, 3).is_empty());
+    }
+
+    #[test]
+    fn metadata_frame_decodes() {
+        let meta = ServerMetadata {
+            action_horizon: 8,
+            action_dim: 7,
+            k: 4,
+            state_dim: 8,
+            history: 8,
+            image_size: 224,
+            cameras: vec!["image".into(), "wrist_image".into()],
+            model: "m".into(),
+        };
+        let b = metadata_frame(&meta, &ServerConfig::default());
+        let Value::Map(m) = msgpack::decode(&b, DecodeLimits::default()).unwrap() else {
+            panic!("not a map")
+        };
+        assert_eq!(m.len(), 12);
+        assert!(m.iter().all(|(k, _)| matches!(k, Value::Str(_))));
+    }
 }

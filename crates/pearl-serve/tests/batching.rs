@@ -112,3 +112,82 @@ async fn shutdown_closes_websockets() {
     }
     assert!(tokio::net::TcpStream::connect(addr).await.is_err());
 }
+
+#[tokio::test]
+async fn lone_client_skips_the_batch_wait() {
+    // A long batch_wait would cost every request of a single client 300 ms; the batcher
+    // flushes as soon as every connected client is in the batch.
+    let cfg = pearl_serve::ServerConfig {
+        batch_wait: std::time::Duration::from_millis(300),
+        ..test_config()
+    };
+    let srv = start(Mock::new(0), cfg).await;
+    let (mut ws, _) = connect(srv.addr).await;
+    let t0 = Instant::now();
+    for _ in 0..5 {
+        infer(&mut ws, libero_obs(&[1.0; 8], "go", 0, 0)).await;
+    }
+    let ws_ms = t0.elapsed().as_secs_f64() * 1000.0;
+    drop(ws);
+    // Wait (bounded) until the server has seen the websocket go away.
+    for _ in 0..200 {
+        if stats(srv.addr).await.ws_active == 0 {
+            break;
+        }
+        tokio::time::sleep(std::time::Duration::from_millis(10)).await;
+    }
+    let body = serde_json::json!({
+        "full_image": jnp_image(16, 0),
+        "wrist_image": jnp_image(16, 0),
+        "state": jnp("<f4", &[8], &f32_bytes(&[0.0; 8])),
+        "instruction": "go",
+    })
+    .to_string();
+    let t0 = Instant::now();
+    let (code, _) = http(srv.addr, "POST", "/act", body.as_bytes()).await;
+    let http_ms = t0.elapsed().as_secs_f64() * 1000.0;
+    assert_eq!(code, 200);
+    assert!(
+        ws_ms < 5.0 * 300.0 * 0.5,
+        "5 ws requests took {ws_ms:.0} ms"
+    );
+    assert!(http_ms < 250.0, "/act took {http_ms:.0} ms");
+    srv.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn full_queue_answers_busy() {
+    let cfg = pearl_serve::ServerConfig {
+        max_batch: 1,
+        max_queue: 1,
+        ..test_config()
+    };
+    let srv = start(Mock::new(500), cfg).await;
+    let addr = srv.addr;
+    let body = serde_json::json!({
+        "full_image": jnp_image(16, 0),
+        "wrist_image": jnp_image(16, 0),
+        "state": jnp("<f4", &[8], &f32_bytes(&[0.0; 8])),
+        "instruction": "go",
+    })
+    .to_string();
+    let mut tasks = Vec::new();
+    for _ in 0..4 {
+        let b = body.clone();
+        tasks.push(tokio::spawn(async move {
+            http(addr, "POST", "/act", b.as_bytes()).await
+        }));
+    }
+    let mut codes = Vec::new();
+    for t in tasks {
+        let (code, reply) = t.await.unwrap();
+        if code == 503 {
+            assert!(reply.contains("busy"), "{reply}");
+        }
+        codes.push(code);
+    }
+    assert!(codes.contains(&200) && codes.contains(&503), "{codes:?}");
+    let st = stats(addr).await;
+    assert!(st.busy_rejections >= 1, "{st:?}");
+    srv.shutdown().await.unwrap();
+}

@@ -121,7 +121,12 @@ fn run(shape: Shape, opt_name: &str, iters: usize, warmup: usize, json: bool) ->
             tot.push(ms(t0, t3));
         }
     }
-    let (f, b, s, t) = (median(&mut fwd), median(&mut bwd), median(&mut stp), median(&mut tot));
+    let (f, b, s, t) = (
+        median(&mut fwd),
+        median(&mut bwd),
+        median(&mut stp),
+        median(&mut tot),
+    );
     let threads = candle_core::utils::get_num_threads();
     if json {
         println!(

@@ -37,7 +37,8 @@ fn parent_dir(path: &Path) -> Option<&Path> {
 /// directories. The temporary file is removed when anything fails.
 fn commit_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     if let Some(dir) = parent_dir(path) {
-        fs::create_dir_all(dir).with_context(|| format!("cannot create directory `{}`", dir.display()))?;
+        fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create directory `{}`", dir.display()))?;
     }
     let tmp = temp_path(path)?;
     let res = (|| -> Result<()> {
@@ -65,7 +66,8 @@ fn commit_atomic(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result
 /// Write raw bytes to `path` atomically.
 pub fn write_bytes_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     commit_atomic(path, |tmp| {
-        let mut f = fs::File::create(tmp).with_context(|| format!("cannot create `{}`", tmp.display()))?;
+        let mut f =
+            fs::File::create(tmp).with_context(|| format!("cannot create `{}`", tmp.display()))?;
         f.write_all(bytes)
             .with_context(|| format!("cannot write `{}`", tmp.display()))?;
         Ok(())
@@ -110,13 +112,22 @@ mod tests {
         let dir = tempfile::tempdir()?;
         let p = dir.path().join("sub/ckpt.safetensors");
         let mut m = HashMap::new();
-        m.insert("a.weight".to_string(), Tensor::arange(0f32, 6.0, &Device::Cpu)?.reshape((2, 3))?);
-        m.insert("meta.step".to_string(), Tensor::from_slice(&[7.0f64], 1, &Device::Cpu)?);
+        m.insert(
+            "a.weight".to_string(),
+            Tensor::arange(0f32, 6.0, &Device::Cpu)?.reshape((2, 3))?,
+        );
+        m.insert(
+            "meta.step".to_string(),
+            Tensor::from_slice(&[7.0f64], 1, &Device::Cpu)?,
+        );
         save_tensors_atomic(&p, &m)?;
         // Overwrite in place.
         save_tensors_atomic(&p, &m)?;
         let back = load_tensors(&p, &Device::Cpu)?;
-        assert_eq!(back["a.weight"].to_vec2::<f32>()?, vec![vec![0., 1., 2.], vec![3., 4., 5.]]);
+        assert_eq!(
+            back["a.weight"].to_vec2::<f32>()?,
+            vec![vec![0., 1., 2.], vec![3., 4., 5.]]
+        );
         assert_eq!(back["meta.step"].dtype(), DType::F64);
         let j = dir.path().join("sub/state.json");
         write_json_atomic(&j, &serde_json::json!({"step": 3, "lr": 1e-4}))?;

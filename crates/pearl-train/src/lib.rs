@@ -10,4 +10,6 @@ pub mod plot;
 pub mod progress;
 pub mod stages;
 
-pub use pearl_nn::optim::{clip_coef, clip_grad_norm, grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup};
+pub use pearl_nn::optim::{
+    clip_coef, clip_grad_norm, grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup,
+};

@@ -75,7 +75,11 @@ impl LossWeights {
 
 fn check_same_shape(a: &Tensor, b: &Tensor, what: &str) -> Result<()> {
     if a.shape() != b.shape() {
-        candle_core::bail!("{what}: prediction has shape {:?}, target has {:?}", a.shape(), b.shape());
+        candle_core::bail!(
+            "{what}: prediction has shape {:?}, target has {:?}",
+            a.shape(),
+            b.shape()
+        );
     }
     Ok(())
 }
@@ -110,7 +114,11 @@ pub fn dct_matrix(t: usize, dtype: DType, dev: &Device) -> Result<Tensor> {
     let tf = t as f64;
     let mut m = Vec::with_capacity(t * t);
     for k in 0..t {
-        let s = if k == 0 { (1.0 / tf).sqrt() } else { (2.0 / tf).sqrt() };
+        let s = if k == 0 {
+            (1.0 / tf).sqrt()
+        } else {
+            (2.0 / tf).sqrt()
+        };
         for n in 0..t {
             m.push(s * (std::f64::consts::PI / tf * (n as f64 + 0.5) * k as f64).cos());
         }
@@ -148,7 +156,10 @@ pub fn dct_loss_weighted(
 ) -> Result<Tensor> {
     check_same_shape(pred, target, "dct_loss")?;
     if pred.rank() != 3 {
-        candle_core::bail!("dct_loss expects (batch, time, dim) action chunks, got shape {:?}", pred.shape());
+        candle_core::bail!(
+            "dct_loss expects (batch, time, dim) action chunks, got shape {:?}",
+            pred.shape()
+        );
     }
     if !(0.0..=1.0).contains(&freq_split) {
         candle_core::bail!("dct_loss: freq_split must be in [0, 1], got {freq_split}");
@@ -292,14 +303,27 @@ mod tests {
         let xt = Tensor::from_vec(flat, (1, 4, 2), &dev)?;
         let y = dct_time(&xt)?.squeeze(0)?.to_vec2::<f64>()?;
         let t = 4.0f64;
-        for k in 0..4 {
-            for d in 0..2 {
-                let s = if k == 0 { (1.0 / t).sqrt() } else { (2.0 / t).sqrt() };
-                let direct: f64 = (0..4)
-                    .map(|n| x[n][d] * (std::f64::consts::PI * (2 * n + 1) as f64 * k as f64 / (2.0 * t)).cos())
+        for (k, row) in y.iter().enumerate() {
+            for (d, got) in row.iter().enumerate() {
+                let s = if k == 0 {
+                    (1.0 / t).sqrt()
+                } else {
+                    (2.0 / t).sqrt()
+                };
+                let direct: f64 = x
+                    .iter()
+                    .enumerate()
+                    .map(|(n, xn)| {
+                        xn[d]
+                            * (std::f64::consts::PI * (2 * n + 1) as f64 * k as f64 / (2.0 * t))
+                                .cos()
+                    })
                     .sum::<f64>()
                     * s;
-                assert!((y[k][d] - direct).abs() < 1e-12, "k={k} d={d}: {} vs {direct}", y[k][d]);
+                assert!(
+                    (got - direct).abs() < 1e-12,
+                    "k={k} d={d}: {got} vs {direct}"
+                );
             }
         }
         // DC coefficient of dim 0 by hand: (1 + 2 - 1 + 0.5) / 2 = 1.25.
@@ -317,9 +341,15 @@ mod tests {
     #[test]
     fn dct_loss_band_weights_and_dc_identity() -> Result<()> {
         let dev = Device::Cpu;
-        assert_eq!(dct_band_weights(8, 0.125, 5.0, 0.0), vec![5.0, 0., 0., 0., 0., 0., 0., 0.]);
+        assert_eq!(
+            dct_band_weights(8, 0.125, 5.0, 0.0),
+            vec![5.0, 0., 0., 0., 0., 0., 0., 0.]
+        );
         assert_eq!(dct_band_weights(16, 0.125, 5.0, 1.0)[..3], [5.0, 5.0, 1.0]);
-        assert_eq!(dct_band_weights(4, 0.125, 2.0, 1.0), vec![2.0, 1.0, 1.0, 1.0]);
+        assert_eq!(
+            dct_band_weights(4, 0.125, 2.0, 1.0),
+            vec![2.0, 1.0, 1.0, 1.0]
+        );
         let mut rng = Rng::new(4);
         let p = rng.randn((3, 8, 7), DType::F64, &dev)?;
         let t = rng.randn((3, 8, 7), DType::F64, &dev)?;
@@ -359,7 +389,10 @@ mod tests {
         let mut rng = Rng::new(9);
         let a_hat = rng.randn((2, 8, 7), DType::F32, &dev)?;
         let a_star = rng.randn((2, 8, 7), DType::F32, &dev)?;
-        let qs = vec![rng.randn((2, 4, 6), DType::F32, &dev)?, rng.randn((2, 4, 6), DType::F32, &dev)?];
+        let qs = vec![
+            rng.randn((2, 4, 6), DType::F32, &dev)?,
+            rng.randn((2, 4, 6), DType::F32, &dev)?,
+        ];
         let q_star = rng.randn((2, 4, 6), DType::F32, &dev)?;
         let w = LossWeights::default();
         let l0 = sft_objective(0, &a_hat, &a_star, &qs, &q_star, &w)?;
@@ -395,7 +428,15 @@ mod tests {
         };
         let loss = || {
             let q1 = (q.as_tensor() * 2.0)?;
-            sft_objective(400, a.as_tensor(), &a_star, &[q.as_tensor().clone(), q1], &q_star, &w).map(|l| l.total)
+            sft_objective(
+                400,
+                a.as_tensor(),
+                &a_star,
+                &[q.as_tensor().clone(), q1],
+                &q_star,
+                &w,
+            )
+            .map(|l| l.total)
         };
         for (name, var) in [("a_hat", &a), ("q", &q)] {
             let c = check_var(name, var, 6, 1e-5, &loss)?;

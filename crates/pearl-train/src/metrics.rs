@@ -90,7 +90,8 @@ impl MetricRecord {
 /// Read every record of a metrics file. A malformed line is an error naming `file:line`, except
 /// an unterminated last line (a write cut short by a crash), which is skipped.
 pub fn read_metrics(path: &Path) -> Result<Vec<MetricRecord>> {
-    let text = fs::read_to_string(path).with_context(|| format!("cannot read metrics file `{}`", path.display()))?;
+    let text = fs::read_to_string(path)
+        .with_context(|| format!("cannot read metrics file `{}`", path.display()))?;
     parse_metrics(&text, path)
 }
 
@@ -122,9 +123,11 @@ pub struct MetricsWriter {
 impl MetricsWriter {
     /// Start a fresh log in `run_dir` (an existing `metrics.jsonl` is replaced).
     pub fn create(run_dir: &Path) -> Result<Self> {
-        fs::create_dir_all(run_dir).with_context(|| format!("cannot create run directory `{}`", run_dir.display()))?;
+        fs::create_dir_all(run_dir)
+            .with_context(|| format!("cannot create run directory `{}`", run_dir.display()))?;
         let path = run_dir.join(METRICS_FILE);
-        let file = File::create(&path).with_context(|| format!("cannot create `{}`", path.display()))?;
+        let file =
+            File::create(&path).with_context(|| format!("cannot create `{}`", path.display()))?;
         Ok(Self {
             path,
             file,
@@ -140,7 +143,8 @@ impl MetricsWriter {
         if !path.exists() {
             return Self::create(run_dir);
         }
-        let text = fs::read_to_string(&path).with_context(|| format!("cannot read `{}`", path.display()))?;
+        let text = fs::read_to_string(&path)
+            .with_context(|| format!("cannot read `{}`", path.display()))?;
         let records = parse_metrics(&text, &path)?;
         let kept: Vec<&MetricRecord> = records.iter().filter(|r| r.step <= resume_step).collect();
         let clean = kept.len() == records.len() && (text.is_empty() || text.ends_with('\n'));
@@ -210,7 +214,10 @@ mod tests {
         assert_eq!(rs[0].get("lr"), Some(1e-4));
         assert!(rs[1].get("loss").unwrap().is_nan());
         let text = fs::read_to_string(w.path())?;
-        assert_eq!(text.lines().next().unwrap(), r#"{"loss":0.5,"lr":0.0001,"step":1}"#);
+        assert_eq!(
+            text.lines().next().unwrap(),
+            r#"{"loss":0.5,"lr":0.0001,"step":1}"#
+        );
         assert!(w.log(3, &[("step", 1.0)]).is_err());
         Ok(())
     }

@@ -56,7 +56,11 @@ fn panels(records: &[MetricRecord]) -> Vec<Panel> {
         for (k, v) in &r.values {
             if let Some(f) = family(k) {
                 if v.is_finite() {
-                    ps[f].series.entry(k.clone()).or_default().push((r.step as f64, *v));
+                    ps[f]
+                        .series
+                        .entry(k.clone())
+                        .or_default()
+                        .push((r.step as f64, *v));
                 }
             }
         }
@@ -84,7 +88,11 @@ fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
     if !lo.is_finite() {
         return (0.0, 1.0);
     }
-    let pad = if hi > lo { 0.05 * (hi - lo) } else { lo.abs().max(1.0) * 0.05 };
+    let pad = if hi > lo {
+        0.05 * (hi - lo)
+    } else {
+        lo.abs().max(1.0) * 0.05
+    };
     (lo - pad, hi + pad)
 }
 
@@ -107,7 +115,9 @@ fn draw(path: &Path, panels: &[Panel], text: bool) -> Result<()> {
             } else {
                 p.title.to_string()
             };
-            b.caption(title, ("sans-serif", 20)).x_label_area_size(32).y_label_area_size(64);
+            b.caption(title, ("sans-serif", 20))
+                .x_label_area_size(32)
+                .y_label_area_size(64);
         }
         let mut chart = b.build_cartesian_2d(x0..x1, y0..y1).map_err(|x| e(&x))?;
         let mut mesh = chart.configure_mesh();
@@ -126,8 +136,9 @@ fn draw(path: &Path, panels: &[Panel], text: bool) -> Result<()> {
                 .draw_series(LineSeries::new(pts.iter().copied(), color.stroke_width(2)))
                 .map_err(|x| e(&x))?;
             if text {
-                s.label(name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2)));
+                s.label(name.as_str()).legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], color.stroke_width(2))
+                });
             }
         }
         if text {
@@ -157,7 +168,9 @@ pub fn plot_run(run_dir: &Path) -> Result<Vec<PathBuf>> {
     let out = dir.join(CURVES_FILE);
     let text = font_available();
     if !text {
-        eprintln!("pearl plot: no system font found (install fonts-dejavu-core); drawing without text");
+        eprintln!(
+            "pearl plot: no system font found (install fonts-dejavu-core); drawing without text"
+        );
     }
     match draw(&out, &ps, text) {
         Ok(()) => {}

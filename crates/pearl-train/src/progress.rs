@@ -8,7 +8,9 @@ use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 
 /// Whether a progress bar should be drawn in this environment.
 pub fn interactive() -> bool {
-    let ci = std::env::var("CI").map(|v| !v.is_empty() && v != "false" && v != "0").unwrap_or(false);
+    let ci = std::env::var("CI")
+        .map(|v| !v.is_empty() && v != "false" && v != "0")
+        .unwrap_or(false);
     !ci && std::io::stderr().is_terminal()
 }
 
@@ -67,7 +69,11 @@ impl TrainProgress {
     pub fn update(&mut self, step: u64, loss: f64, batch_size: usize) {
         self.samples += batch_size as u64;
         let secs = self.started.elapsed().as_secs_f64();
-        self.last_rate = if secs > 0.0 { self.samples as f64 / secs } else { 0.0 };
+        self.last_rate = if secs > 0.0 {
+            self.samples as f64 / secs
+        } else {
+            0.0
+        };
         self.bar.set_position(step);
         self.bar
             .set_message(format!("loss {loss:.4} | {:.1} samples/s", self.last_rate));

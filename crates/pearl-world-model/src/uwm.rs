@@ -283,10 +283,11 @@ impl<C: LatentCodec> Uwm<C> {
         Ok(b)
     }
 
-    /// Paper App. B.3 / UWM post-training on action-free video (Sec. 4.1, `t_a -> T`):
-    /// epsilon-prediction MSE on next-observation latents with the action timestep fixed at
-    /// `T - 1` (UWM's value for samples without actions; the action input is
-    /// `add_noise(0, action_noise, T - 1)`), per-sample observation timesteps `t_obs`.
+    /// Paper Sec. 4.1 / UWM post-training on action-free video (`t_a -> T`): epsilon-prediction
+    /// MSE on next-observation latents with the action timestep fixed at `T - 1` (UWM's value
+    /// for samples without actions, `action_t[~action_mask] = num_train_steps - 1`; the action
+    /// input is `add_noise(0, action_noise, T - 1)` as UWM's video datasets give zero actions),
+    /// independent per-sample observation timesteps `t_obs`.
     pub fn loss_video_only(
         &self,
         cond: &Tensor,
@@ -296,6 +297,23 @@ impl<C: LatentCodec> Uwm<C> {
         action_noise: &Tensor,
         train: bool,
     ) -> Result<Tensor> {
+        Ok(self
+            .video_only_losses(cond, next_obs_latent, t_obs, obs_noise, action_noise, train)?
+            .0)
+    }
+
+    /// `(dynamics_loss, action_loss)` of a video-only batch. UWM's `forward` returns their sum
+    /// (it does not mask the action loss of action-free samples: the target is then the action
+    /// noise at `T - 1`); [`Self::loss_video_only`] is the dynamics term alone.
+    pub fn video_only_losses(
+        &self,
+        cond: &Tensor,
+        next_obs_latent: &Tensor,
+        t_obs: &[usize],
+        obs_noise: &Tensor,
+        action_noise: &Tensor,
+        train: bool,
+    ) -> Result<(Tensor, Tensor)> {
         let b = self.check_cond(cond)?;
         let ta = vec![self.cfg.ddim.num_train_steps - 1; b];
         let noisy_action = self
@@ -304,10 +322,12 @@ impl<C: LatentCodec> Uwm<C> {
         let noisy_obs = self.ddim.add_noise(next_obs_latent, obs_noise, t_obs)?;
         let taf: Vec<f64> = ta.iter().map(|&t| t as f64).collect();
         let tof: Vec<f64> = t_obs.iter().map(|&t| t as f64).collect();
-        let (_, pred) = self
-            .net
-            .forward(cond, &noisy_action, &taf, &noisy_obs, &tof, train)?;
-        (pred - obs_noise)?.sqr()?.mean_all()
+        let (a_pred, o_pred) =
+            self.net
+                .forward(cond, &noisy_action, &taf, &noisy_obs, &tof, train)?;
+        let dynamics = (o_pred - obs_noise)?.sqr()?.mean_all()?;
+        let action = (a_pred - action_noise)?.sqr()?.mean_all()?;
+        Ok((dynamics, action))
     }
 
     /// Draw the noise of one video-only training step: per-sample timesteps in `0..T`,
@@ -358,8 +378,9 @@ impl<C: LatentCodec> LatentWorldModel for Uwm<C> {
             );
         }
         let cond = cond.to_dtype(self.dtype)?;
-        let action_tok = self.net.embed_action(&noise.action.to_dtype(self.dtype)?)?;
-        let mut x = noise.obs.to_dtype(self.dtype)?;
+        let action = noise.action.to_device(&self.device)?.to_dtype(self.dtype)?;
+        let action_tok = self.net.embed_action(&action)?;
+        let mut x = noise.obs.to_device(&self.device)?.to_dtype(self.dtype)?;
         for &t in self.ddim.timesteps() {
             let eps = self.predict_obs_eps(&cond, &action_tok, &x, noise.action_t, t, train)?;
             x = self.ddim.step(&eps, t, &x)?;

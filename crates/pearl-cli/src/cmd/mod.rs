@@ -2,4 +2,5 @@ pub mod act;
 pub mod data;
 pub mod info;
 pub mod plot;
+pub mod serve;
 pub mod train;
