@@ -75,7 +75,8 @@ fn bench(name: &str, video: bool, workers: usize, cache: usize) -> anyhow::Resul
     let root = dir.path().join("ds");
     write(&root, video, 20, 50, 64)?;
     let mut ds = LeRobotDataset::open(&root)?;
-    ds.set_video_cache_episodes(cache);
+    // One episode of one 64 x 64 camera is 50 * 64 * 64 * 3 bytes.
+    ds.set_video_cache_bytes(cache * 50 * 64 * 64 * 3);
     let ds = Arc::new(ds);
     let spec = SampleSpec {
         image_size: 64,

@@ -5,7 +5,7 @@
 //!
 //! Numeric columns are held in memory as f32; image-in-parquet features keep their encoded
 //! PNG/JPEG bytes (decoded on access); video features are decoded one episode at a time by
-//! ffmpeg into a bounded cache.
+//! ffmpeg into a cache bounded in bytes (oldest episode evicted first).
 
 use crate::meta::{EpisodeMeta, FeatureInfo, Info, VideoSpan};
 use crate::parquet_io::{self as pio, read_batches};
@@ -16,8 +16,8 @@ use std::collections::{BTreeMap, HashMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};
 
-/// Decoded episodes of video features kept in memory (per dataset).
-pub const VIDEO_CACHE_EPISODES: usize = 32;
+/// Bytes of decoded video episodes kept in memory per dataset (RGB frames at native size).
+pub const VIDEO_CACHE_BYTES: usize = 1 << 30;
 
 type VideoKey = (String, usize);
 
@@ -25,6 +25,7 @@ type VideoKey = (String, usize);
 struct VideoCache {
     map: HashMap<VideoKey, Arc<Vec<u8>>>,
     order: VecDeque<VideoKey>,
+    bytes: usize,
 }
 
 /// A LeRobot v3.0 dataset opened from a local directory.
@@ -42,7 +43,7 @@ pub struct LeRobotDataset {
     row_episode: Vec<u32>,
     task_index: Vec<i64>,
     video_cache: Mutex<VideoCache>,
-    video_cache_cap: usize,
+    video_cache_bytes: usize,
 }
 
 impl std::fmt::Debug for LeRobotDataset {
@@ -319,7 +320,7 @@ impl LeRobotDataset {
             row_episode,
             task_index,
             video_cache: Mutex::new(VideoCache::default()),
-            video_cache_cap: VIDEO_CACHE_EPISODES,
+            video_cache_bytes: VIDEO_CACHE_BYTES,
         })
     }
 
@@ -480,11 +481,15 @@ impl LeRobotDataset {
         )?);
         let mut c = self.lock_cache();
         if !c.map.contains_key(&ck) {
+            c.bytes += frames.len();
             c.order.push_back(ck.clone());
             c.map.insert(ck, frames.clone());
-            while c.order.len() > self.video_cache_cap {
+            // Evict oldest first, always keeping the episode just decoded.
+            while c.bytes > self.video_cache_bytes && c.order.len() > 1 {
                 if let Some(old) = c.order.pop_front() {
-                    c.map.remove(&old);
+                    if let Some(v) = c.map.remove(&old) {
+                        c.bytes -= v.len();
+                    }
                 }
             }
         }
@@ -495,9 +500,9 @@ impl LeRobotDataset {
         self.video_cache.lock().unwrap_or_else(|p| p.into_inner())
     }
 
-    /// Number of decoded episodes the video cache keeps.
-    pub fn set_video_cache_episodes(&mut self, n: usize) {
-        self.video_cache_cap = n.max(1);
+    /// Memory budget of the decoded-video cache (default [`VIDEO_CACHE_BYTES`]).
+    pub fn set_video_cache_bytes(&mut self, bytes: usize) {
+        self.video_cache_bytes = bytes;
     }
 
     /// `meta/stats.json` as written by the dataset's producer (None if absent).

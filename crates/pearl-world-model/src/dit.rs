@@ -11,11 +11,15 @@ use pearl_nn::linear::Linear;
 use pearl_nn::norm::LayerNorm;
 
 use crate::config::UwmConfig;
+use crate::frozen::{frozen_matmul_t, FrozenAwareLinear};
 use crate::patch::{patchify, unpatchify};
 
 /// UWM's `init_weights`: Linear weights N(0, 0.02^2), zero bias.
-fn lin(d_in: usize, d_out: usize, bias: bool, vb: VarBuilder) -> Result<Linear> {
-    Linear::normal(d_in, d_out, bias, 0.02, vb)
+/// Evaluated with [`frozen_matmul_t`]: no weight-gradient matmul when the weights are frozen.
+fn lin(d_in: usize, d_out: usize, bias: bool, vb: VarBuilder) -> Result<FrozenAwareLinear> {
+    Ok(FrozenAwareLinear(Linear::normal(
+        d_in, d_out, bias, 0.02, vb,
+    )?))
 }
 
 /// Mish `x * tanh(softplus(x))` (PyTorch `nn.Mish`), with a stable softplus
@@ -42,8 +46,8 @@ pub fn uwm_sinusoidal(t: &[f64], dim: usize, dtype: DType, dev: &Device) -> Resu
 /// `Sequential(Linear, Mish, Linear)`: weight names `0.*` and `2.*`.
 #[derive(Clone, Debug)]
 struct MishMlp {
-    l0: Linear,
-    l2: Linear,
+    l0: FrozenAwareLinear,
+    l2: FrozenAwareLinear,
 }
 
 impl MishMlp {
@@ -61,8 +65,8 @@ impl MishMlp {
 /// UWM `Attention` (timm names `qkv`, `proj`), no mask, no rotary embedding.
 #[derive(Clone, Debug)]
 struct SelfAttention {
-    qkv: Linear,
-    proj: Linear,
+    qkv: FrozenAwareLinear,
+    proj: FrozenAwareLinear,
     heads: usize,
 }
 
@@ -86,8 +90,8 @@ impl SelfAttention {
 struct AdaLnBlock {
     norm: LayerNorm,
     attn: SelfAttention,
-    fc1: Linear,
-    fc2: Linear,
+    fc1: FrozenAwareLinear,
+    fc2: FrozenAwareLinear,
     ada: AdaLnModulation,
 }
 
@@ -125,7 +129,7 @@ pub struct DualNoisePredictionNet {
     cfg: UwmConfig,
     patch_w: Tensor, // Conv3d weight (D, C, pf, ph, pw)
     patch_b: Tensor,
-    patch_decoder: Linear,
+    patch_decoder: FrozenAwareLinear,
     action_encoder: MishMlp,
     action_decoder: MishMlp,
     timestep_proj: MishMlp,
@@ -133,7 +137,7 @@ pub struct DualNoisePredictionNet {
     pos_embed: Tensor,
     blocks: Vec<AdaLnBlock>,
     head_ada: AdaLnModulation,
-    head_linear: Linear,
+    head_linear: FrozenAwareLinear,
 }
 
 impl DualNoisePredictionNet {
@@ -172,7 +176,7 @@ impl DualNoisePredictionNet {
         let vh = vb.pp("head");
         let head_ada = AdaLnModulation::new(cfg.adaln_dim(), d, 2, init, vh.clone())?;
         let head_linear = if cfg.adaln_zero_init {
-            Linear::zeros(d, d, true, vh.pp("linear"))?
+            FrozenAwareLinear(Linear::zeros(d, d, true, vh.pp("linear"))?)
         } else {
             lin(d, d, true, vh.pp("linear"))?
         };
@@ -222,7 +226,7 @@ impl DualNoisePredictionNet {
         let w = self
             .patch_w
             .reshape((self.cfg.embed_dim, self.cfg.patch_dim()))?;
-        pearl_nn::linear::matmul_t(&p, &w)?.broadcast_add(&self.patch_b)
+        frozen_matmul_t(&p, &w)?.broadcast_add(&self.patch_b)
     }
 
     /// Run the transformer on embedded action and observation tokens; `cond` is the full AdaLN

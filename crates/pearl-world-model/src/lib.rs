@@ -4,6 +4,7 @@
 pub mod config;
 pub mod ddim;
 pub mod dit;
+pub mod frozen;
 pub mod meta;
 pub mod patch;
 pub mod resnet;
