@@ -2,7 +2,7 @@
 //! dropout 0, Gaussian A, zero B). Base weights are frozen; `merge` folds the adapter in for
 //! inference.
 
-use candle_core::{Module, Result, Tensor};
+use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Module, Result, Shape, Storage, Tensor};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -139,9 +139,79 @@ pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     y.reshape(out)
 }
 
+/// `x @ W^T` for a frozen `W` (not a `Var`) whose backward computes only the input gradient:
+/// candle's matmul backward always computes both operand gradients, so every frozen linear layer
+/// (backbone base weights, the world model) would pay a weight-gradient matmul nobody reads.
+/// CPU, f32/f64 custom op; elsewhere the ordinary matmul.
+struct FrozenMatmulT {
+    w: Tensor, // (out, in), not a Var
+}
+
+fn cpu_tensor(s: &CpuStorage, l: &Layout) -> Result<Tensor> {
+    let (start, end) = l
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg("frozen-matmul: non-contiguous input".into()))?;
+    match s {
+        CpuStorage::F32(v) => Tensor::from_slice(&v[start..end], l.shape(), &Device::Cpu),
+        CpuStorage::F64(v) => Tensor::from_slice(&v[start..end], l.shape(), &Device::Cpu),
+        _ => candle_core::bail!("frozen-matmul: unsupported dtype"),
+    }
+}
+
+impl CustomOp1 for FrozenMatmulT {
+    fn name(&self) -> &'static str {
+        "frozen-matmul-t"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let y = cpu_tensor(s, l)?.matmul(&self.w.t()?)?;
+        let (st, yl) = y.storage_and_layout();
+        let (start, end) = yl.contiguous_offsets().ok_or_else(|| {
+            candle_core::Error::Msg("frozen-matmul: non-contiguous output".into())
+        })?;
+        let out = match &*st {
+            Storage::Cpu(CpuStorage::F32(v)) => CpuStorage::F32(v[start..end].to_vec()),
+            Storage::Cpu(CpuStorage::F64(v)) => CpuStorage::F64(v[start..end].to_vec()),
+            _ => candle_core::bail!("frozen-matmul: unexpected output storage"),
+        };
+        Ok((out, y.shape().clone()))
+    }
+
+    fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(grad.matmul(&self.w)?))
+    }
+}
+
+/// `x @ w^T` (any rank, flattened to 2-D) with the input-only backward when it applies:
+/// CPU, f32/f64, `w` not a `Var`, `x` tracked by autograd. Otherwise `pearl_nn`'s `matmul_t`.
+pub fn frozen_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    let fits = matches!(x.device(), Device::Cpu)
+        && matches!(x.dtype(), DType::F32 | DType::F64)
+        && x.dtype() == w.dtype()
+        && !w.is_variable()
+        && !w.track_op()
+        && x.track_op();
+    if !fits {
+        return matmul_t(x, w);
+    }
+    let dims = x.dims();
+    let d_in = *dims.last().unwrap_or(&1);
+    let rows = x.elem_count() / d_in.max(1);
+    let y = x
+        .reshape((rows, d_in))?
+        .contiguous()?
+        .apply_op1(FrozenMatmulT { w: w.clone() })?;
+    let mut out = dims.to_vec();
+    if let Some(l) = out.last_mut() {
+        *l = w.dim(0)?;
+    }
+    y.reshape(out)
+}
+
+
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut y = matmul_t(x, &self.weight)?;
+        let mut y = frozen_matmul_t(x, &self.weight)?;
         if let Some(l) = &self.lora {
             let low = matmul_t(&matmul_t(x, &l.a)?, &l.b)?;
             y = (y + (low * l.scale)?)?;
