@@ -80,6 +80,9 @@ pub struct TrainArgs {
     /// Override the number of refinement rounds K.
     #[arg(long)]
     pub k: Option<usize>,
+    /// Steps of the action-MSE warm-up omega(n) (paper: 1000; shorten for short CPU runs).
+    #[arg(long)]
+    pub mse_warmup: Option<usize>,
 }
 
 pub fn device(name: &str) -> anyhow::Result<candle_core::Device> {
@@ -158,6 +161,9 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
     let mut cfg = data.cfg.clone();
     if let Some(k) = x.k {
         cfg.refine.k = k;
+    }
+    if let Some(w) = x.mse_warmup {
+        cfg.training.mse_warmup_steps = w;
     }
     let wm = match (&x.world_model, x.allow_untrained_wm) {
         (Some(run), _) => Some(stage_file(run, WORLD_MODEL_FILE)?),
