@@ -5,7 +5,11 @@ mod cmd;
 use clap::{Parser, Subcommand};
 
 #[derive(Parser)]
-#[command(name = "pearl", version, about = "PearlVLA in Rust: latent-refinement VLA policy")]
+#[command(
+    name = "pearl",
+    version,
+    about = "PearlVLA in Rust: latent-refinement VLA policy"
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -32,13 +32,31 @@ pub struct ActionHead {
 
 impl ActionHead {
     /// `dim`: the refinement bottleneck width (the head's width).
-    pub fn new(cfg: &ActionHeadConfig, dim: usize, mod_init_std: f64, vb: VarBuilder) -> Result<Self> {
-        let dims = BlockDims { dim, memory_dim: dim, cond_dim: dim, heads: cfg.heads, mlp_ratio: cfg.mlp_ratio };
+    pub fn new(
+        cfg: &ActionHeadConfig,
+        dim: usize,
+        mod_init_std: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        let dims = BlockDims {
+            dim,
+            memory_dim: dim,
+            cond_dim: dim,
+            heads: cfg.heads,
+            mlp_ratio: cfg.mlp_ratio,
+        };
         let layers = (0..cfg.layers)
             .map(|i| AdaLnBlock::new(dims, mod_init_std.max(0.02), vb.pp("layers").pp(i)))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
-            queries: vb.get_with_hints((cfg.horizon, dim), "queries", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            queries: vb.get_with_hints(
+                (cfg.horizon, dim),
+                "queries",
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            )?,
             layers,
             norm: LayerNorm::new(dim, 1e-6, vb.pp("norm"))?,
             out: Linear::zeros(dim, cfg.action_dim, true, vb.pp("out_proj"))?,
@@ -50,7 +68,11 @@ impl ActionHead {
         let b = z_final.dim(0)?;
         let (h, d) = self.queries.dims2()?;
         let cond = z_final.mean(D::Minus2)?;
-        let mut x = self.queries.unsqueeze(0)?.broadcast_as((b, h, d))?.contiguous()?;
+        let mut x = self
+            .queries
+            .unsqueeze(0)?
+            .broadcast_as((b, h, d))?
+            .contiguous()?;
         for layer in &self.layers {
             x = layer.forward_t(&x, z_final, &cond, train)?;
         }

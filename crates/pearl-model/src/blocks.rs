@@ -36,19 +36,41 @@ impl AdaLnBlock {
         Ok(Self {
             modulation: AdaLnModulation::new(d.cond_dim, d.dim, 9, mod_init_std, vb.clone())?,
             self_attn: MultiHeadAttention::new(d.dim, d.dim, d.dim, d.heads, vb.pp("self_attn"))?,
-            cross_attn: MultiHeadAttention::new(d.dim, d.memory_dim, d.dim, d.heads, vb.pp("cross_attn"))?,
-            mlp: Mlp::new(d.dim, d.dim * d.mlp_ratio, d.dim, Activation::Gelu, vb.pp("mlp"))?,
+            cross_attn: MultiHeadAttention::new(
+                d.dim,
+                d.memory_dim,
+                d.dim,
+                d.heads,
+                vb.pp("cross_attn"),
+            )?,
+            mlp: Mlp::new(
+                d.dim,
+                d.dim * d.mlp_ratio,
+                d.dim,
+                Activation::Gelu,
+                vb.pp("mlp"),
+            )?,
             norm: LayerNorm::no_affine(1e-6),
         })
     }
 
     /// `x`: (B, T, dim); `memory`: (B, M, memory_dim); `cond`: (B, cond_dim).
-    pub fn forward_t(&self, x: &Tensor, memory: &Tensor, cond: &Tensor, train: bool) -> Result<Tensor> {
+    pub fn forward_t(
+        &self,
+        x: &Tensor,
+        memory: &Tensor,
+        cond: &Tensor,
+        train: bool,
+    ) -> Result<Tensor> {
         let m = self.modulation.forward(cond)?;
         let h = modulate(&self.norm.forward_t(x, train)?, &m[0], &m[1])?;
         let x = (x + gated(&self.self_attn.forward_t(&h, None, None, train)?, &m[2])?)?;
         let h = modulate(&self.norm.forward_t(&x, train)?, &m[3], &m[4])?;
-        let x = (&x + gated(&self.cross_attn.forward_t(&h, Some(memory), None, train)?, &m[5])?)?;
+        let x = (&x
+            + gated(
+                &self.cross_attn.forward_t(&h, Some(memory), None, train)?,
+                &m[5],
+            )?)?;
         let h = modulate(&self.norm.forward_t(&x, train)?, &m[6], &m[7])?;
         &x + gated(&self.mlp.forward(&h)?, &m[8])?
     }

@@ -44,7 +44,11 @@ pub struct Manifest {
 
 impl Manifest {
     pub fn new(step: usize, frozen: FrozenSources) -> Self {
-        Self { format: "pearl-checkpoint-v1".into(), step, frozen }
+        Self {
+            format: "pearl-checkpoint-v1".into(),
+            step,
+            frozen,
+        }
     }
 }
 
@@ -52,43 +56,63 @@ impl Manifest {
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
     let dir = path.parent().unwrap_or(Path::new("."));
     std::fs::create_dir_all(dir)?;
-    let tmp = dir.join(format!(".{}.tmp", path.file_name().and_then(|n| n.to_str()).unwrap_or("file")));
-    std::fs::write(&tmp, bytes).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path).map_err(|e| anyhow::anyhow!("cannot move {} into place: {e}", path.display()))?;
+    let tmp = dir.join(format!(
+        ".{}.tmp",
+        path.file_name().and_then(|n| n.to_str()).unwrap_or("file")
+    ));
+    std::fs::write(&tmp, bytes)
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?;
+    std::fs::rename(&tmp, path)
+        .map_err(|e| anyhow::anyhow!("cannot move {} into place: {e}", path.display()))?;
     Ok(())
 }
 
 /// Save tensors as safetensors, atomically.
 pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
     let tmp = path.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(tensors, &tmp).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?;
+    candle_core::safetensors::save(tensors, &tmp)
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?;
     std::fs::rename(&tmp, path)?;
     Ok(())
 }
 
 /// Save the trainable weights, config and manifest of `store` into `dir`.
-pub fn save(dir: &Path, cfg: &PearlConfig, store: &ParamStore, manifest: &Manifest) -> anyhow::Result<()> {
+pub fn save(
+    dir: &Path,
+    cfg: &PearlConfig,
+    store: &ParamStore,
+    manifest: &Manifest,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir)?;
     save_tensors(&dir.join(WEIGHTS_FILE), &store.trainable_tensors())?;
     write_atomic(&dir.join(CONFIG_FILE), cfg.to_json()?.as_bytes())?;
-    write_atomic(&dir.join(MANIFEST_FILE), serde_json::to_string_pretty(manifest)?.as_bytes())?;
+    write_atomic(
+        &dir.join(MANIFEST_FILE),
+        serde_json::to_string_pretty(manifest)?.as_bytes(),
+    )?;
     Ok(())
 }
 
 pub fn read_config(dir: &Path) -> anyhow::Result<PearlConfig> {
     let p = dir.join(CONFIG_FILE);
-    let s = std::fs::read_to_string(&p).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", p.display()))?;
+    let s = std::fs::read_to_string(&p)
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", p.display()))?;
     PearlConfig::from_json(&s).map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))
 }
 
 pub fn read_manifest(dir: &Path) -> anyhow::Result<Manifest> {
     let p = dir.join(MANIFEST_FILE);
-    let s = std::fs::read_to_string(&p).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", p.display()))?;
+    let s = std::fs::read_to_string(&p)
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", p.display()))?;
     serde_json::from_str(&s).map_err(|e| anyhow::anyhow!("{}: invalid manifest: {e}", p.display()))
 }
 
 /// The first path (`a.b.c`) where two JSON values differ.
-pub fn first_difference(a: &serde_json::Value, b: &serde_json::Value, path: &str) -> Option<String> {
+pub fn first_difference(
+    a: &serde_json::Value,
+    b: &serde_json::Value,
+    path: &str,
+) -> Option<String> {
     use serde_json::Value::Object;
     match (a, b) {
         (Object(x), Object(y)) => {
@@ -96,21 +120,36 @@ pub fn first_difference(a: &serde_json::Value, b: &serde_json::Value, path: &str
             keys.sort();
             keys.dedup();
             keys.into_iter().find_map(|k| {
-                let p = if path.is_empty() { k.clone() } else { format!("{path}.{k}") };
+                let p = if path.is_empty() {
+                    k.clone()
+                } else {
+                    format!("{path}.{k}")
+                };
                 match (x.get(k), y.get(k)) {
                     (Some(u), Some(v)) => first_difference(u, v, &p),
                     _ => Some(p),
                 }
             })
         }
-        _ if a != b => Some(if path.is_empty() { "<root>".into() } else { path.into() }),
+        _ if a != b => Some(if path.is_empty() {
+            "<root>".into()
+        } else {
+            path.into()
+        }),
         _ => None,
     }
 }
 
 /// Refuse a checkpoint whose config differs from `expected`, naming the first field.
-pub fn check_config(found: &PearlConfig, expected: &PearlConfig, source: &Path) -> anyhow::Result<()> {
-    let (a, b) = (serde_json::to_value(found)?, serde_json::to_value(expected)?);
+pub fn check_config(
+    found: &PearlConfig,
+    expected: &PearlConfig,
+    source: &Path,
+) -> anyhow::Result<()> {
+    let (a, b) = (
+        serde_json::to_value(found)?,
+        serde_json::to_value(expected)?,
+    );
     if let Some(field) = first_difference(&a, &b, "") {
         anyhow::bail!(
             "checkpoint {} does not match the requested config: `{field}` differs ({} vs {})",
@@ -124,7 +163,9 @@ pub fn check_config(found: &PearlConfig, expected: &PearlConfig, source: &Path) 
 
 fn pointer(v: &serde_json::Value, dotted: &str) -> String {
     let p = format!("/{}", dotted.replace('.', "/"));
-    v.pointer(&p).map(|x| x.to_string()).unwrap_or_else(|| "absent".into())
+    v.pointer(&p)
+        .map(|x| x.to_string())
+        .unwrap_or_else(|| "absent".into())
 }
 
 /// A loaded policy and the store holding its parameters.
@@ -162,9 +203,17 @@ pub fn load(
     let src = weights.display().to_string();
     store.require_loaded(trainable_sft, &src)?;
     if manifest.frozen.world_model.is_some() {
-        store.require_loaded(|n| n.starts_with("world_model."), "the world-model checkpoint")?;
+        store.require_loaded(
+            |n| n.starts_with("world_model."),
+            "the world-model checkpoint",
+        )?;
     }
-    Ok(Loaded { cfg, manifest, store, policy })
+    Ok(Loaded {
+        cfg,
+        manifest,
+        store,
+        policy,
+    })
 }
 
 #[cfg(test)]

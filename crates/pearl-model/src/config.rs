@@ -65,7 +65,10 @@ pub struct PearlConfig {
 pub const PRESETS: [&str; 2] = ["openvla-7b", "small"];
 
 fn default_cameras() -> Vec<String> {
-    vec!["observation.images.image".into(), "observation.images.wrist_image".into()]
+    vec![
+        "observation.images.image".into(),
+        "observation.images.wrist_image".into(),
+    ]
 }
 
 impl PearlConfig {
@@ -76,11 +79,24 @@ impl PearlConfig {
             image_size: 224,
             cameras: default_cameras(),
             backbone: PrismaticConfig::paper(),
-            proprio: ProprioConfig { state_dim: 7, history: 8, width: 256, layers: 1, heads: 4, mlp_ratio: 4 },
+            proprio: ProprioConfig {
+                state_dim: 7,
+                history: 8,
+                width: 256,
+                layers: 1,
+                heads: 4,
+                mlp_ratio: 4,
+            },
             meta_queries: MetaQueryConfig::default(),
             refine: RefineConfig::paper(),
             world_model: UwmConfig::paper(),
-            action_head: ActionHeadConfig { horizon: 8, action_dim: 7, layers: 2, heads: 12, mlp_ratio: 4 },
+            action_head: ActionHeadConfig {
+                horizon: 8,
+                action_dim: 7,
+                layers: 2,
+                heads: 12,
+                mlp_ratio: 4,
+            },
             training: TrainingConfig::paper(),
         }
     }
@@ -93,11 +109,24 @@ impl PearlConfig {
             image_size: 64,
             cameras: default_cameras(),
             backbone: PrismaticConfig::small(),
-            proprio: ProprioConfig { state_dim: 8, history: 8, width: 64, layers: 1, heads: 4, mlp_ratio: 4 },
+            proprio: ProprioConfig {
+                state_dim: 8,
+                history: 8,
+                width: 64,
+                layers: 1,
+                heads: 4,
+                mlp_ratio: 4,
+            },
             meta_queries: MetaQueryConfig::default(),
             refine: RefineConfig::small(),
             world_model: UwmConfig::small(7),
-            action_head: ActionHeadConfig { horizon: 8, action_dim: 7, layers: 2, heads: 4, mlp_ratio: 4 },
+            action_head: ActionHeadConfig {
+                horizon: 8,
+                action_dim: 7,
+                layers: 2,
+                heads: 4,
+                mlp_ratio: 4,
+            },
             training: TrainingConfig::paper(),
         }
     }
@@ -128,13 +157,21 @@ impl PearlConfig {
         self.backbone.validate()?;
         self.world_model.validate()?;
         let r = &self.refine;
-        if r.dim % r.heads != 0 {
-            anyhow::bail!("refine.dim {} is not divisible by refine.heads {}", r.dim, r.heads);
+        if !r.dim.is_multiple_of(r.heads) {
+            anyhow::bail!(
+                "refine.dim {} is not divisible by refine.heads {}",
+                r.dim,
+                r.heads
+            );
         }
         if r.k > r.timesteps.len() {
-            anyhow::bail!("refine.k = {} exceeds the {} residual timesteps", r.k, r.timesteps.len());
+            anyhow::bail!(
+                "refine.k = {} exceeds the {} residual timesteps",
+                r.k,
+                r.timesteps.len()
+            );
         }
-        if self.world_model.cond_dim() % r.query_slots != 0 {
+        if !self.world_model.cond_dim().is_multiple_of(r.query_slots) {
             anyhow::bail!(
                 "world-model condition width {} is not divisible by refine.query_slots {}",
                 self.world_model.cond_dim(),
@@ -142,7 +179,11 @@ impl PearlConfig {
             );
         }
         if self.cameras.len() != self.world_model.num_views {
-            anyhow::bail!("{} cameras but the world model has {} views", self.cameras.len(), self.world_model.num_views);
+            anyhow::bail!(
+                "{} cameras but the world model has {} views",
+                self.cameras.len(),
+                self.world_model.num_views
+            );
         }
         if self.backbone.n_meta_queries != self.meta_queries.total() {
             anyhow::bail!(
@@ -159,7 +200,8 @@ impl PearlConfig {
     }
 
     pub fn from_json(s: &str) -> anyhow::Result<Self> {
-        let c: Self = serde_json::from_str(s).map_err(|e| anyhow::anyhow!("invalid Pearl config: {e}"))?;
+        let c: Self =
+            serde_json::from_str(s).map_err(|e| anyhow::anyhow!("invalid Pearl config: {e}"))?;
         c.validate()?;
         Ok(c)
     }

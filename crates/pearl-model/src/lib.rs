@@ -6,12 +6,12 @@
 pub mod action_head;
 pub mod blocks;
 pub mod checkpoint;
-pub mod meta_query;
-pub mod proprio;
-pub mod refine;
 pub mod config;
+pub mod meta_query;
 pub mod params;
 pub mod policy;
+pub mod proprio;
+pub mod refine;
 
 pub use config::PearlConfig;
 pub use policy::{ForwardOptions, PearlPolicy, PolicyInput, PolicyOutput};

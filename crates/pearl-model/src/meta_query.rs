@@ -17,7 +17,10 @@ pub struct MetaQueryConfig {
 
 impl Default for MetaQueryConfig {
     fn default() -> Self {
-        Self { num_visual: 4, num_plan: 8 }
+        Self {
+            num_visual: 4,
+            num_plan: 8,
+        }
     }
 }
 
@@ -35,14 +38,24 @@ pub struct MetaQueries {
 
 impl MetaQueries {
     pub fn new(cfg: &MetaQueryConfig, hidden: usize, vb: VarBuilder) -> Result<Self> {
-        let tokens = vb.get_with_hints((cfg.total(), hidden), "tokens", Init::Randn { mean: 0.0, stdev: 0.02 })?;
+        let tokens = vb.get_with_hints(
+            (cfg.total(), hidden),
+            "tokens",
+            Init::Randn {
+                mean: 0.0,
+                stdev: 0.02,
+            },
+        )?;
         Ok(Self { tokens })
     }
 
     /// (B, 12, hidden) embeddings to append after the text.
     pub fn expand(&self, batch: usize) -> Result<Tensor> {
         let (n, h) = self.tokens.dims2()?;
-        self.tokens.unsqueeze(0)?.broadcast_as((batch, n, h))?.contiguous()
+        self.tokens
+            .unsqueeze(0)?
+            .broadcast_as((batch, n, h))?
+            .contiguous()
     }
 }
 
@@ -70,6 +83,9 @@ impl MetaQuerySplit {
     pub fn split(&self, h_meta: &Tensor, train: bool) -> Result<(Tensor, Tensor)> {
         let z = self.proj.forward(&self.norm.forward_t(h_meta, train)?)?;
         let n = z.dim(1)?;
-        Ok((z.narrow(1, 0, self.num_visual)?, z.narrow(1, self.num_visual, n - self.num_visual)?))
+        Ok((
+            z.narrow(1, 0, self.num_visual)?,
+            z.narrow(1, self.num_visual, n - self.num_visual)?,
+        ))
     }
 }

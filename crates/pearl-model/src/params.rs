@@ -56,13 +56,22 @@ mod tests {
 
     #[test]
     fn stage_rules() {
-        assert!(trainable_sft("language_model.model.layers.0.self_attn.q_proj.lora_A.weight"));
-        assert!(!trainable_sft("language_model.model.layers.0.self_attn.q_proj.weight"));
-        assert!(!trainable_sft("world_model.noise_pred_net.blocks.0.attn.qkv.weight"));
+        assert!(trainable_sft(
+            "language_model.model.layers.0.self_attn.q_proj.lora_A.weight"
+        ));
+        assert!(!trainable_sft(
+            "language_model.model.layers.0.self_attn.q_proj.weight"
+        ));
+        assert!(!trainable_sft(
+            "world_model.noise_pred_net.blocks.0.attn.qkv.weight"
+        ));
         assert!(trainable_sft("refine_net.layers.0.mlp.fc1.weight"));
         assert!(trainable_rl("future_encoder.norm.weight"));
         assert!(!trainable_rl("action_head.out_proj.weight"));
         assert_eq!(bucket("composer.beta"), "meta_queries_and_composer");
-        assert_eq!(bucket("world_model.obs_encoder.vae.decoder.conv_in.weight"), "vae_frozen");
+        assert_eq!(
+            bucket("world_model.obs_encoder.vae.decoder.conv_in.weight"),
+            "vae_frozen"
+        );
     }
 }

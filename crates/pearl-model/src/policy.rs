@@ -79,7 +79,11 @@ impl PearlPolicy {
     }
 
     /// Build around an already loaded (frozen) world model.
-    pub fn with_world_model(cfg: &PearlConfig, vb: VarBuilder, world_model: SharedWorldModel) -> anyhow::Result<Self> {
+    pub fn with_world_model(
+        cfg: &PearlConfig,
+        vb: VarBuilder,
+        world_model: SharedWorldModel,
+    ) -> anyhow::Result<Self> {
         cfg.validate()?;
         let hidden = cfg.backbone.llm.hidden_size;
         let r = &cfg.refine;
@@ -87,7 +91,12 @@ impl PearlPolicy {
         let refine = RefinementLoop {
             schedule: RefineSchedule::new(r)?,
             composer: WorldQueryComposer::new(r, wm.cond_dim(), vb.clone())?,
-            future_encoder: FutureEncoder::new(r, wm.patch_dim(), wm.num_patch_tokens(), vb.pp("future_encoder"))?,
+            future_encoder: FutureEncoder::new(
+                r,
+                wm.patch_dim(),
+                wm.num_patch_tokens(),
+                vb.pp("future_encoder"),
+            )?,
             refine_net: RefineNet::new(r, vb.pp("refine_net"))?,
             patch: wm.patch,
             detach_world_model: r.detach_world_model,
@@ -97,9 +106,19 @@ impl PearlPolicy {
             backbone: PrismaticBackbone::new(&cfg.backbone, vb.clone())?,
             proprio: ProprioEncoder::new(&cfg.proprio, hidden, vb.pp("proprio_encoder"))?,
             meta_queries: MetaQueries::new(&cfg.meta_queries, hidden, vb.pp("meta_queries"))?,
-            split: MetaQuerySplit::new(&cfg.meta_queries, hidden, r.dim, vb.pp("meta_query_bottleneck"))?,
+            split: MetaQuerySplit::new(
+                &cfg.meta_queries,
+                hidden,
+                r.dim,
+                vb.pp("meta_query_bottleneck"),
+            )?,
             refine,
-            action_head: ActionHead::new(&cfg.action_head, r.dim, r.modulation_init_std, vb.pp("action_head"))?,
+            action_head: ActionHead::new(
+                &cfg.action_head,
+                r.dim,
+                r.modulation_init_std,
+                vb.pp("action_head"),
+            )?,
             world_model,
         })
     }
@@ -125,13 +144,24 @@ impl PearlPolicy {
             proprio: self.proprio.forward_t(&input.proprio, train)?,
             meta_queries: self.meta_queries.expand(b)?,
         };
-        let h_meta = self.backbone.forward_t(&input.images, &input.text_ids, &input.text_len, &extra, train)?;
+        let h_meta = self.backbone.forward_t(
+            &input.images,
+            &input.text_ids,
+            &input.text_len,
+            &extra,
+            train,
+        )?;
         self.split.split(&h_meta, train)
     }
 
     /// The full policy forward. `rng` draws the plan noise eps and the world model's rollout
     /// template eps_o, so a fixed seed gives fixed actions.
-    pub fn forward(&self, input: &PolicyInput, opts: ForwardOptions, rng: &mut Rng) -> Result<PolicyOutput> {
+    pub fn forward(
+        &self,
+        input: &PolicyInput,
+        opts: ForwardOptions,
+        rng: &mut Rng,
+    ) -> Result<PolicyOutput> {
         let (z_vis, z_tilde0) = self.encode(input, opts.train)?;
         let b = z_vis.dim(0)?;
         let z_0 = if opts.plan_noise {
@@ -140,8 +170,20 @@ impl PearlPolicy {
         } else {
             z_tilde0.clone()
         };
-        let noise = if opts.k > 0 { Some(self.rollout_noise(b, rng, z_vis.dtype())?) } else { None };
-        let trace = self.refine.run(self.world_model.as_ref(), &z_vis, &z_tilde0, &z_0, opts.k, noise.as_ref(), opts.train)?;
+        let noise = if opts.k > 0 {
+            Some(self.rollout_noise(b, rng, z_vis.dtype())?)
+        } else {
+            None
+        };
+        let trace = self.refine.run(
+            self.world_model.as_ref(),
+            &z_vis,
+            &z_tilde0,
+            &z_0,
+            opts.k,
+            noise.as_ref(),
+            opts.train,
+        )?;
         let actions = self.action_head.forward_t(&trace.z_final, opts.train)?;
         Ok(PolicyOutput { actions, trace })
     }
@@ -169,10 +211,22 @@ impl PearlPolicy {
 impl PolicyInput {
     /// Build from per-row prompt ids as a tokenizer returns them: a leading `bos_id` is dropped
     /// (the backbone inserts its own `[BOS]` at position 0), rows are right-padded with `pad_id`.
-    pub fn from_prompt_rows(images: Tensor, proprio: Tensor, rows: &[Vec<u32>], bos_id: u32, pad_id: u32) -> Result<Self> {
+    pub fn from_prompt_rows(
+        images: Tensor,
+        proprio: Tensor,
+        rows: &[Vec<u32>],
+        bos_id: u32,
+        pad_id: u32,
+    ) -> Result<Self> {
         let rows: Vec<&[u32]> = rows
             .iter()
-            .map(|r| if r.first() == Some(&bos_id) { &r[1..] } else { &r[..] })
+            .map(|r| {
+                if r.first() == Some(&bos_id) {
+                    &r[1..]
+                } else {
+                    &r[..]
+                }
+            })
             .collect();
         let l = rows.iter().map(|r| r.len()).max().unwrap_or(0).max(1);
         let mut ids = Vec::with_capacity(rows.len() * l);
@@ -182,6 +236,11 @@ impl PolicyInput {
         }
         let text_len = rows.iter().map(|r| r.len()).collect();
         let text_ids = Tensor::from_vec(ids, (rows.len(), l), images.device())?;
-        Ok(Self { images, proprio, text_ids, text_len })
+        Ok(Self {
+            images,
+            proprio,
+            text_ids,
+            text_len,
+        })
     }
 }

@@ -38,7 +38,14 @@ impl ProprioEncoder {
             .collect::<Result<Vec<_>>>()?;
         Ok(Self {
             input: Linear::new(cfg.state_dim, cfg.width, true, vb.pp("input_proj"))?,
-            pos: vb.get_with_hints((cfg.history, cfg.width), "pos_embed", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            pos: vb.get_with_hints(
+                (cfg.history, cfg.width),
+                "pos_embed",
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            )?,
             blocks,
             norm: LayerNorm::new(cfg.width, 1e-5, vb.pp("norm"))?,
             output: Linear::new(cfg.width, out_dim, true, vb.pp("output_proj"))?,
@@ -50,7 +57,10 @@ impl ProprioEncoder {
     pub fn forward_t(&self, history: &Tensor, train: bool) -> Result<Tensor> {
         let p = history.dim(1)?;
         if p != self.history {
-            candle_core::bail!("proprio history has {p} steps, the model expects {}", self.history);
+            candle_core::bail!(
+                "proprio history has {p} steps, the model expects {}",
+                self.history
+            );
         }
         let mut h = self.input.forward(history)?.broadcast_add(&self.pos)?;
         for b in &self.blocks {

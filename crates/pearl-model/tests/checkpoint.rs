@@ -22,20 +22,41 @@ fn round_trip_and_refusals() -> anyhow::Result<()> {
         }
     }
     let x = synthetic_input(&cfg, 1, 5, &mut Rng::new(2), &dev)?;
-    let opts = ForwardOptions { k: 2, train: false, plan_noise: true };
-    let a = policy.forward(&x, opts, &mut Rng::new(3))?.actions.flatten_all()?.to_vec1::<f32>()?;
+    let opts = ForwardOptions {
+        k: 2,
+        train: false,
+        plan_noise: true,
+    };
+    let a = policy
+        .forward(&x, opts, &mut Rng::new(3))?
+        .actions
+        .flatten_all()?
+        .to_vec1::<f32>()?;
 
     let dir = tempfile::tempdir()?;
-    let manifest = Manifest::new(7, FrozenSources { init_seed: 5, ..Default::default() });
+    let manifest = Manifest::new(
+        7,
+        FrozenSources {
+            init_seed: 5,
+            ..Default::default()
+        },
+    );
     checkpoint::save(dir.path(), &cfg, &store, &manifest)?;
     let loaded = checkpoint::load(dir.path(), Some(&cfg), trainable_sft, DType::F32, &dev)?;
     assert_eq!(loaded.manifest.step, 7);
-    let b = loaded.policy.forward(&x, opts, &mut Rng::new(3))?.actions.flatten_all()?.to_vec1::<f32>()?;
+    let b = loaded
+        .policy
+        .forward(&x, opts, &mut Rng::new(3))?
+        .actions
+        .flatten_all()?
+        .to_vec1::<f32>()?;
     assert_eq!(a, b);
 
     let mut other = cfg.clone();
     other.refine.k = 2;
-    let err = checkpoint::load(dir.path(), Some(&other), trainable_sft, DType::F32, &dev).err().expect("must refuse");
+    let err = checkpoint::load(dir.path(), Some(&other), trainable_sft, DType::F32, &dev)
+        .err()
+        .expect("must refuse");
     assert!(err.to_string().contains("refine.k"), "{err}");
 
     // Drop one tensor from model.safetensors: the error names it.
@@ -43,7 +64,12 @@ fn round_trip_and_refusals() -> anyhow::Result<()> {
     let mut t = candle_core::safetensors::load(&w, &dev)?;
     t.remove("refine_net.out_proj.weight");
     candle_core::safetensors::save(&t, &w)?;
-    let err = checkpoint::load(dir.path(), None, trainable_sft, DType::F32, &dev).err().expect("must refuse");
-    assert!(err.to_string().contains("refine_net.out_proj.weight"), "{err}");
+    let err = checkpoint::load(dir.path(), None, trainable_sft, DType::F32, &dev)
+        .err()
+        .expect("must refuse");
+    assert!(
+        err.to_string().contains("refine_net.out_proj.weight"),
+        "{err}"
+    );
     Ok(())
 }

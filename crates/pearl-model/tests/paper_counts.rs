@@ -18,10 +18,21 @@ fn paper_preset_matches_table_6() -> anyhow::Result<()> {
     ];
     for (k, want, tol) in paper {
         let got = c[k] as f64;
-        assert!(((got - want) / want).abs() <= tol, "{k}: {got} vs paper {want}");
+        assert!(
+            ((got - want) / want).abs() <= tol,
+            "{k}: {got} vs paper {want}"
+        );
     }
     // The frozen parts are billions / hundreds of millions.
-    assert!(c["backbone_frozen"] > 7_000_000_000, "{}", c["backbone_frozen"]);
-    assert!(c["world_model_frozen"] > 100_000_000, "{}", c["world_model_frozen"]);
+    assert!(
+        c["backbone_frozen"] > 7_000_000_000,
+        "{}",
+        c["backbone_frozen"]
+    );
+    assert!(
+        c["world_model_frozen"] > 100_000_000,
+        "{}",
+        c["world_model_frozen"]
+    );
     Ok(())
 }

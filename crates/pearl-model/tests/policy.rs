@@ -28,7 +28,12 @@ fn perturb_zero_init(store: &ParamStore, seed: u64) -> anyhow::Result<()> {
     let mut rng = Rng::new(seed);
     for (name, v) in store.vars() {
         let t = v.as_tensor();
-        if t.abs()?.max_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()? == 0.0 {
+        if t.abs()?
+            .max_all()?
+            .to_dtype(DType::F64)?
+            .to_scalar::<f64>()?
+            == 0.0
+        {
             let r = (rng.randn(t.shape(), t.dtype(), t.device())? * 0.05)?;
             store.set_var(&name, &r)?;
         }
@@ -37,7 +42,10 @@ fn perturb_zero_init(store: &ParamStore, seed: u64) -> anyhow::Result<()> {
 }
 
 fn max_abs(t: &Tensor) -> anyhow::Result<f64> {
-    Ok(t.abs()?.max_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+    Ok(t.abs()?
+        .max_all()?
+        .to_dtype(DType::F64)?
+        .to_scalar::<f64>()?)
 }
 
 #[test]
@@ -46,9 +54,21 @@ fn zero_init_head_and_refine_residual() -> anyhow::Result<()> {
     let (_, policy) = build(&cfg, 0, DType::F32)?;
     let mut rng = Rng::new(1);
     let x = synthetic_input(&cfg, 2, 5, &mut rng, &Device::Cpu)?;
-    let out = policy.forward(&x, ForwardOptions { k: 4, train: false, plan_noise: true }, &mut rng)?;
+    let out = policy.forward(
+        &x,
+        ForwardOptions {
+            k: 4,
+            train: false,
+            plan_noise: true,
+        },
+        &mut rng,
+    )?;
     assert_eq!(out.actions.dims(), &[2, cfg.action_head.horizon, 4]);
-    assert_eq!(max_abs(&out.actions)?, 0.0, "zero-initialised final projection");
+    assert_eq!(
+        max_abs(&out.actions)?,
+        0.0,
+        "zero-initialised final projection"
+    );
     for r in &out.trace.rounds {
         assert_eq!(max_abs(&r.delta)?, 0.0, "RefineNet residual starts at zero");
     }
@@ -61,14 +81,39 @@ fn k_rounds_follow_the_write_back_equation() -> anyhow::Result<()> {
     let (store, policy) = build(&cfg, 0, DType::F32)?;
     perturb_zero_init(&store, 9)?;
     let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
-    let k0 = policy.forward(&x, ForwardOptions { k: 0, train: false, plan_noise: false }, &mut Rng::new(2))?;
+    let k0 = policy.forward(
+        &x,
+        ForwardOptions {
+            k: 0,
+            train: false,
+            plan_noise: false,
+        },
+        &mut Rng::new(2),
+    )?;
     assert!(k0.trace.rounds.is_empty());
-    assert_eq!(max_abs(&(&k0.trace.z_final - &k0.trace.z_tilde0)?)?, 0.0, "K = 0 decodes z_0");
-    let k4 = policy.forward(&x, ForwardOptions { k: 4, train: false, plan_noise: false }, &mut Rng::new(2))?;
+    assert_eq!(
+        max_abs(&(&k0.trace.z_final - &k0.trace.z_tilde0)?)?,
+        0.0,
+        "K = 0 decodes z_0"
+    );
+    let k4 = policy.forward(
+        &x,
+        ForwardOptions {
+            k: 4,
+            train: false,
+            plan_noise: false,
+        },
+        &mut Rng::new(2),
+    )?;
     assert_eq!(k4.trace.rounds.len(), 4);
     let sched = &policy.refinement().schedule;
     for (k, r) in k4.trace.rounds.iter().enumerate() {
-        let next = k4.trace.rounds.get(k + 1).map(|n| n.z.clone()).unwrap_or(k4.trace.z_final.clone());
+        let next = k4
+            .trace
+            .rounds
+            .get(k + 1)
+            .map(|n| n.z.clone())
+            .unwrap_or(k4.trace.z_final.clone());
         let expect = (&r.z + (&r.delta * sched.write_back(k))?)?;
         assert!(max_abs(&(next - expect)?)? < 1e-6);
         assert!(max_abs(&r.delta)? > 0.0);
@@ -77,7 +122,17 @@ fn k_rounds_follow_the_write_back_equation() -> anyhow::Result<()> {
     assert!(d > 1e-6, "refinement changes the actions ({d})");
     // The world queries move with the plan: q_0 != q_3.
     assert!(max_abs(&(&k4.trace.rounds[0].q - &k4.trace.rounds[3].q)?)? > 0.0);
-    assert!(policy.forward(&x, ForwardOptions { k: 5, train: false, plan_noise: false }, &mut Rng::new(2)).is_err());
+    assert!(policy
+        .forward(
+            &x,
+            ForwardOptions {
+                k: 5,
+                train: false,
+                plan_noise: false
+            },
+            &mut Rng::new(2)
+        )
+        .is_err());
     Ok(())
 }
 
@@ -88,11 +143,23 @@ fn same_seed_same_actions() -> anyhow::Result<()> {
         let (store, policy) = build(&cfg, 3, DType::F32)?;
         perturb_zero_init(&store, 4)?;
         let x = synthetic_input(&cfg, 1, 5, &mut Rng::new(5), &Device::Cpu)?;
-        let out = policy.forward(&x, ForwardOptions { k: 2, train: false, plan_noise: true }, &mut Rng::new(seed))?;
+        let out = policy.forward(
+            &x,
+            ForwardOptions {
+                k: 2,
+                train: false,
+                plan_noise: true,
+            },
+            &mut Rng::new(seed),
+        )?;
         Ok(out.actions.flatten_all()?.to_vec1::<f32>()?)
     };
     assert_eq!(run(7)?, run(7)?);
-    assert_ne!(run(7)?, run(8)?, "the plan noise and rollout template come from the seed");
+    assert_ne!(
+        run(7)?,
+        run(8)?,
+        "the plan noise and rollout template come from the seed"
+    );
     Ok(())
 }
 
@@ -102,15 +169,36 @@ fn fused_inference_matches_differentiable_path() -> anyhow::Result<()> {
     let (store, policy) = build(&cfg, 0, DType::F32)?;
     perturb_zero_init(&store, 1)?;
     let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
-    let a = policy.forward(&x, ForwardOptions { k: 2, train: false, plan_noise: true }, &mut Rng::new(2))?;
-    let b = policy.forward(&x, ForwardOptions { k: 2, train: true, plan_noise: true }, &mut Rng::new(2))?;
+    let a = policy.forward(
+        &x,
+        ForwardOptions {
+            k: 2,
+            train: false,
+            plan_noise: true,
+        },
+        &mut Rng::new(2),
+    )?;
+    let b = policy.forward(
+        &x,
+        ForwardOptions {
+            k: 2,
+            train: true,
+            plan_noise: true,
+        },
+        &mut Rng::new(2),
+    )?;
     let d = max_abs(&(&a.actions - &b.actions)?)?;
     assert!(d < 1e-4, "{d}");
     Ok(())
 }
 
 /// SFT-style loss: action MSE (x25) plus the mean over rounds of MSE(q_k, q*).
-fn sft_like_loss(policy: &PearlPolicy, cfg: &PearlConfig, seed: u64, dtype: DType) -> candle_core::Result<Tensor> {
+fn sft_like_loss(
+    policy: &PearlPolicy,
+    cfg: &PearlConfig,
+    seed: u64,
+    dtype: DType,
+) -> candle_core::Result<Tensor> {
     let dev = Device::Cpu;
     let mut rng = Rng::new(seed);
     let x = synthetic_input(cfg, 2, 4, &mut rng, &dev).map_err(candle_core::Error::wrap)?;
@@ -120,8 +208,20 @@ fn sft_like_loss(policy: &PearlPolicy, cfg: &PearlConfig, seed: u64, dtype: DTyp
         ..x
     };
     let window = synthetic_window(cfg, 2, &mut rng, &dev)?.to_dtype(dtype)?;
-    let target = rng.randn((2, cfg.action_head.horizon, cfg.action_head.action_dim), dtype, &dev)?;
-    let out = policy.forward(&x, ForwardOptions { k: 2, train: true, plan_noise: true }, &mut rng)?;
+    let target = rng.randn(
+        (2, cfg.action_head.horizon, cfg.action_head.action_dim),
+        dtype,
+        &dev,
+    )?;
+    let out = policy.forward(
+        &x,
+        ForwardOptions {
+            k: 2,
+            train: true,
+            plan_noise: true,
+        },
+        &mut rng,
+    )?;
     let q_star = policy.teacher_condition(&window)?;
     let mse = ((&out.actions - &target)?.sqr()?.mean_all()? * 25.0)?;
     let mut align = Tensor::zeros((), dtype, &dev)?;
@@ -140,10 +240,16 @@ fn every_trainable_parameter_gets_a_gradient() -> anyhow::Result<()> {
     let vars = store.vars();
     assert!(vars.len() > 100, "{} trainable tensors", vars.len());
     let dead = dead_gradients(&loss, &vars)?;
-    assert!(dead.is_empty(), "parameters without a usable gradient: {dead:?}");
+    assert!(
+        dead.is_empty(),
+        "parameters without a usable gradient: {dead:?}"
+    );
     // Frozen parts are plain tensors: the backbone base and the world model are not Vars.
     assert!(vars.iter().all(|(n, _)| trainable_sft(n)));
-    assert!(store.frozen().iter().any(|(n, _)| n.starts_with("world_model.")));
+    assert!(store
+        .frozen()
+        .iter()
+        .any(|(n, _)| n.starts_with("world_model.")));
     Ok(())
 }
 
@@ -168,10 +274,16 @@ fn gradients_match_finite_differences() -> anyhow::Result<()> {
         "action_head.out_proj.weight",
     ];
     for name in picks {
-        let (_, var) = vars.iter().find(|(n, _)| n == name).ok_or_else(|| anyhow::anyhow!("no var {name}"))?;
+        let (_, var) = vars
+            .iter()
+            .find(|(n, _)| n == name)
+            .ok_or_else(|| anyhow::anyhow!("no var {name}"))?;
         let c = check_var(name, var, 2, 1e-5, &loss)?;
         assert!(c.max_rel_err < 1e-3, "{name}: {c:?}");
-        assert!(c.analytic.iter().any(|g| *g != 0.0), "{name}: zero gradient");
+        assert!(
+            c.analytic.iter().any(|g| *g != 0.0),
+            "{name}: zero gradient"
+        );
     }
     Ok(())
 }

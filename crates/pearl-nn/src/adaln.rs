@@ -26,7 +26,13 @@ pub struct AdaLnModulation {
 }
 
 impl AdaLnModulation {
-    pub fn new(cond_dim: usize, dim: usize, chunks: usize, init_std: f64, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cond_dim: usize,
+        dim: usize,
+        chunks: usize,
+        init_std: f64,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let vb = vb.pp("adaLN_modulation").pp("1");
         let linear = if init_std == 0.0 {
             Linear::zeros(cond_dim, chunks * dim, true, vb)?

@@ -7,7 +7,13 @@ use crate::linear::{Linear, LoraConfig};
 
 /// Scaled dot-product attention on `(B, H, Tq, Dh)` / `(B, H, Tk, Dh)` tensors.
 /// `mask` is additive and broadcastable to `(B, H, Tq, Tk)` (0 = attend, `-inf`/large negative = not).
-pub fn scaled_dot_product(q: &Tensor, k: &Tensor, v: &Tensor, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+pub fn scaled_dot_product(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    train: bool,
+) -> Result<Tensor> {
     let dh = q.dim(D::Minus1)?;
     let q = (q.contiguous()? * (1.0 / (dh as f64).sqrt()))?;
     let mut att = q.matmul(&k.contiguous()?.transpose(2, 3)?.contiguous()?)?;
@@ -47,7 +53,13 @@ pub struct MultiHeadAttention {
 
 impl MultiHeadAttention {
     /// `dim`: query width; `kv_dim`: memory width (== dim for self-attention); `out_dim`: output.
-    pub fn new(dim: usize, kv_dim: usize, out_dim: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        dim: usize,
+        kv_dim: usize,
+        out_dim: usize,
+        heads: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Self::with_lora(dim, kv_dim, out_dim, heads, None, vb)
     }
 
@@ -59,7 +71,7 @@ impl MultiHeadAttention {
         lora: Option<LoraConfig>,
         vb: VarBuilder,
     ) -> Result<Self> {
-        if dim % heads != 0 {
+        if !dim.is_multiple_of(heads) {
             candle_core::bail!("attention width {dim} is not divisible by {heads} heads");
         }
         Ok(Self {
@@ -72,7 +84,13 @@ impl MultiHeadAttention {
     }
 
     /// `x`: (B, Tq, dim); `memory`: (B, Tk, kv_dim) or `None` for self-attention.
-    pub fn forward_t(&self, x: &Tensor, memory: Option<&Tensor>, mask: Option<&Tensor>, train: bool) -> Result<Tensor> {
+    pub fn forward_t(
+        &self,
+        x: &Tensor,
+        memory: Option<&Tensor>,
+        mask: Option<&Tensor>,
+        train: bool,
+    ) -> Result<Tensor> {
         let mem = memory.unwrap_or(x);
         let q = split_heads(&self.q.forward(x)?, self.heads)?;
         let k = split_heads(&self.k.forward(mem)?, self.heads)?;

@@ -24,7 +24,8 @@ pub fn sinusoidal(t: &[f32], dim: usize, max_period: f64, dev: &Device) -> Resul
 mod tests {
     #[test]
     fn zero_time_is_cos_one_sin_zero() -> anyhow::Result<()> {
-        let e = super::sinusoidal(&[0.0, 3.0], 8, 10000.0, &candle_core::Device::Cpu)?.to_vec2::<f32>()?;
+        let e = super::sinusoidal(&[0.0, 3.0], 8, 10000.0, &candle_core::Device::Cpu)?
+            .to_vec2::<f32>()?;
         assert_eq!(&e[0][..4], &[1.0; 4]);
         assert_eq!(&e[0][4..], &[0.0; 4]);
         assert!((e[1][0] - 3f32.cos()).abs() < 1e-6);

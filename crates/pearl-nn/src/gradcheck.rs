@@ -30,7 +30,11 @@ pub fn check_var(
         .flatten_all()?
         .to_dtype(candle_core::DType::F64)?
         .to_vec1::<f64>()?;
-    let orig = var.as_tensor().flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
+    let orig = var
+        .as_tensor()
+        .flatten_all()?
+        .to_dtype(candle_core::DType::F64)?
+        .to_vec1::<f64>()?;
     let n = orig.len();
     let step = (n / n_coords.max(1)).max(1);
     let mut analytic = vec![];
@@ -41,7 +45,9 @@ pub fn check_var(
             let mut w = orig.clone();
             w[idx] += delta;
             var.set(&Tensor::from_vec(w, var.shape(), var.device())?.to_dtype(var.dtype())?)?;
-            loss()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()
+            loss()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()
         };
         let num = (f(eps)? - f(-eps)?) / (2.0 * eps);
         let a = g[idx];
@@ -51,7 +57,12 @@ pub fn check_var(
         numeric.push(num);
     }
     var.set(&Tensor::from_vec(orig, var.shape(), var.device())?.to_dtype(var.dtype())?)?;
-    Ok(GradCheck { name: name.to_string(), analytic, numeric, max_rel_err: worst })
+    Ok(GradCheck {
+        name: name.to_string(),
+        analytic,
+        numeric,
+        max_rel_err: worst,
+    })
 }
 
 /// Names of `vars` whose gradient is missing, non-finite or identically zero.
@@ -62,7 +73,10 @@ pub fn dead_gradients(loss: &Tensor, vars: &[(String, Var)]) -> Result<Vec<Strin
         match grads.get(v.as_tensor()) {
             None => dead.push(format!("{name} (no gradient)")),
             Some(g) => {
-                let g = g.flatten_all()?.to_dtype(candle_core::DType::F64)?.to_vec1::<f64>()?;
+                let g = g
+                    .flatten_all()?
+                    .to_dtype(candle_core::DType::F64)?
+                    .to_vec1::<f64>()?;
                 if g.iter().any(|x| !x.is_finite()) {
                     dead.push(format!("{name} (non-finite)"));
                 } else if g.iter().all(|x| *x == 0.0) {

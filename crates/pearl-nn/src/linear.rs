@@ -2,7 +2,9 @@
 //! dropout 0, Gaussian A, zero B). Base weights are frozen; `merge` folds the adapter in for
 //! inference.
 
-use candle_core::{CpuStorage, CustomOp1, DType, Device, Layout, Module, Result, Shape, Storage, Tensor};
+use candle_core::{
+    CpuStorage, CustomOp1, DType, Device, Layout, Module, Result, Shape, Storage, Tensor,
+};
 use candle_nn::{Init, VarBuilder};
 use serde::{Deserialize, Serialize};
 
@@ -48,7 +50,11 @@ pub struct Linear {
 
 impl Linear {
     pub fn from_weights(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias, lora: None }
+        Self {
+            weight,
+            bias,
+            lora: None,
+        }
     }
 
     /// A plain linear layer with PyTorch's default init.
@@ -63,7 +69,16 @@ impl Linear {
 
     /// Linear layer with `N(0, std^2)` weights and zero bias (small or zero-ish init).
     pub fn normal(d_in: usize, d_out: usize, bias: bool, std: f64, vb: VarBuilder) -> Result<Self> {
-        Self::init(d_in, d_out, bias, Init::Randn { mean: 0.0, stdev: std }, vb)
+        Self::init(
+            d_in,
+            d_out,
+            bias,
+            Init::Randn {
+                mean: 0.0,
+                stdev: std,
+            },
+            vb,
+        )
     }
 
     fn init(d_in: usize, d_out: usize, bias: bool, init: Init, vb: VarBuilder) -> Result<Self> {
@@ -73,7 +88,11 @@ impl Linear {
         } else {
             None
         };
-        Ok(Self { weight, bias, lora: None })
+        Ok(Self {
+            weight,
+            bias,
+            lora: None,
+        })
     }
 
     /// Linear layer, with a LoRA adapter when `lora` is given.
@@ -84,10 +103,21 @@ impl Linear {
         lora: Option<LoraConfig>,
         vb: VarBuilder,
     ) -> Result<Self> {
-        let weight = vb.get_with_hints((d_out, d_in), "weight", candle_nn::init::DEFAULT_KAIMING_NORMAL)?;
+        let weight = vb.get_with_hints(
+            (d_out, d_in),
+            "weight",
+            candle_nn::init::DEFAULT_KAIMING_NORMAL,
+        )?;
         let bound = 1.0 / (d_in as f64).sqrt();
         let bias = if bias {
-            Some(vb.get_with_hints(d_out, "bias", Init::Uniform { lo: -bound, up: bound })?)
+            Some(vb.get_with_hints(
+                d_out,
+                "bias",
+                Init::Uniform {
+                    lo: -bound,
+                    up: bound,
+                },
+            )?)
         } else {
             None
         };
@@ -96,7 +126,10 @@ impl Linear {
                 a: vb.get_with_hints(
                     (cfg.rank, d_in),
                     "lora_A.weight",
-                    Init::Randn { mean: 0.0, stdev: 1.0 / cfg.rank as f64 },
+                    Init::Randn {
+                        mean: 0.0,
+                        stdev: 1.0 / cfg.rank as f64,
+                    },
                 )?,
                 b: vb.get_with_hints((d_out, cfg.rank), "lora_B.weight", Init::Const(0.0))?,
                 scale: cfg.scale(),
@@ -122,7 +155,11 @@ impl Linear {
             Some(l) => (&self.weight + (l.b.matmul(&l.a)? * l.scale)?)?,
             None => self.weight.clone(),
         };
-        Ok(Self { weight, bias: self.bias.clone(), lora: None })
+        Ok(Self {
+            weight,
+            bias: self.bias.clone(),
+            lora: None,
+        })
     }
 }
 
@@ -208,7 +245,6 @@ pub fn frozen_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     y.reshape(out)
 }
 
-
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let mut y = frozen_matmul_t(x, &self.weight)?;
@@ -238,12 +274,21 @@ mod tests {
         let l = Linear::with_lora(6, 5, true, Some(cfg), vb.pp("fc"))?;
         let x = crate::rng::Rng::new(2).randn((3, 6), DType::F32, &dev)?;
         let base = Linear::from_weights(l.weight().clone(), l.bias().cloned());
-        let d0 = (l.forward(&x)? - base.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let d0 = (l.forward(&x)? - base.forward(&x)?)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
         assert_eq!(d0, 0.0, "B = 0 at init");
-        s.set_var("fc.lora_B.weight", &crate::rng::Rng::new(3).randn((5, 4), DType::F32, &dev)?)?;
+        s.set_var(
+            "fc.lora_B.weight",
+            &crate::rng::Rng::new(3).randn((5, 4), DType::F32, &dev)?,
+        )?;
         let l = Linear::with_lora(6, 5, true, Some(cfg), vb.pp("fc"))?;
         let merged = l.merge()?;
-        let d = (l.forward(&x)? - merged.forward(&x)?)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        let d = (l.forward(&x)? - merged.forward(&x)?)?
+            .abs()?
+            .max_all()?
+            .to_scalar::<f32>()?;
         assert!(d < 1e-5, "merge drift {d}");
         assert_eq!(s.vars().len(), 2, "only the adapter trains");
         Ok(())

@@ -14,7 +14,13 @@ pub struct Mlp {
 }
 
 impl Mlp {
-    pub fn new(dim: usize, hidden: usize, out: usize, act: Activation, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        dim: usize,
+        hidden: usize,
+        out: usize,
+        act: Activation,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         Self::with_lora(dim, hidden, out, act, None, vb)
     }
 

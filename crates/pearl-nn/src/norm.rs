@@ -22,7 +22,11 @@ impl LayerNorm {
 
     /// LayerNorm without learnable affine (AdaLN blocks: `elementwise_affine=False`).
     pub fn no_affine(eps: f64) -> Self {
-        Self { weight: None, bias: None, eps }
+        Self {
+            weight: None,
+            bias: None,
+            eps,
+        }
     }
 
     pub fn forward_t(&self, x: &Tensor, train: bool) -> Result<Tensor> {
@@ -37,7 +41,9 @@ impl LayerNorm {
         let mean = x32.mean_keepdim(D::Minus1)?;
         let xc = x32.broadcast_sub(&mean)?;
         let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        let mut y = xc.broadcast_div(&(var + self.eps)?.sqrt()?)?.to_dtype(x.dtype())?;
+        let mut y = xc
+            .broadcast_div(&(var + self.eps)?.sqrt()?)?
+            .to_dtype(x.dtype())?;
         if let Some(w) = &self.weight {
             y = y.broadcast_mul(w)?;
         }
@@ -69,8 +75,18 @@ impl RmsNorm {
         }
         let x32 = upcast(x)?;
         let ms = x32.sqr()?.mean_keepdim(D::Minus1)?;
-        let y = x32.broadcast_div(&(ms + self.eps)?.sqrt()?)?.to_dtype(x.dtype())?;
+        let y = x32
+            .broadcast_div(&(ms + self.eps)?.sqrt()?)?
+            .to_dtype(x.dtype())?;
         y.broadcast_mul(&self.weight)
+    }
+}
+
+/// Half-precision inputs are normalised in f32; f32/f64 stay as they are.
+fn upcast(x: &Tensor) -> Result<Tensor> {
+    match x.dtype() {
+        candle_core::DType::BF16 | candle_core::DType::F16 => x.to_dtype(candle_core::DType::F32),
+        _ => Ok(x.clone()),
     }
 }
 
@@ -96,13 +112,5 @@ mod tests {
             assert!(d < 1e-5, "{d}");
         }
         Ok(())
-    }
-}
-
-/// Half-precision inputs are normalised in f32; f32/f64 stay as they are.
-fn upcast(x: &Tensor) -> Result<Tensor> {
-    match x.dtype() {
-        candle_core::DType::BF16 | candle_core::DType::F16 => x.to_dtype(candle_core::DType::F32),
-        _ => Ok(x.clone()),
     }
 }

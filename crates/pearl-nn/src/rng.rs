@@ -73,7 +73,12 @@ impl Rng {
     }
 
     /// Standard-normal tensor.
-    pub fn randn<S: Into<Shape>>(&mut self, shape: S, dtype: DType, dev: &Device) -> Result<Tensor> {
+    pub fn randn<S: Into<Shape>>(
+        &mut self,
+        shape: S,
+        dtype: DType,
+        dev: &Device,
+    ) -> Result<Tensor> {
         let shape = shape.into();
         let v = self.normal_vec(shape.elem_count());
         Tensor::from_vec(v, shape, dev)?.to_dtype(dtype)

@@ -105,9 +105,8 @@ impl ParamStore {
 
     /// Load a safetensors file; `prefix` is prepended to every name (e.g. `"world_model."`).
     pub fn load_safetensors(&self, path: &Path, prefix: &str, dev: &Device) -> anyhow::Result<()> {
-        let tensors = candle_core::safetensors::load(path, dev).map_err(|e| {
-            anyhow::anyhow!("cannot read safetensors file {}: {e}", path.display())
-        })?;
+        let tensors = candle_core::safetensors::load(path, dev)
+            .map_err(|e| anyhow::anyhow!("cannot read safetensors file {}: {e}", path.display()))?;
         self.load_tensors(
             tensors
                 .into_iter()
@@ -163,7 +162,11 @@ impl ParamStore {
     }
 
     /// Error naming the first parameter matching `must_load` that was initialised, not loaded.
-    pub fn require_loaded(&self, must_load: impl Fn(&str) -> bool, source: &str) -> anyhow::Result<()> {
+    pub fn require_loaded(
+        &self,
+        must_load: impl Fn(&str) -> bool,
+        source: &str,
+    ) -> anyhow::Result<()> {
         let missing: Vec<String> = self
             .initialised_names()
             .into_iter()
@@ -230,15 +233,28 @@ impl ParamStore {
 }
 
 /// Draw the initial value of a parameter from the `(seed, name)` stream.
-pub fn init_tensor(seed: u64, name: &str, shape: &Shape, init: Init, dtype: DType, dev: &Device) -> Result<Tensor> {
+pub fn init_tensor(
+    seed: u64,
+    name: &str,
+    shape: &Shape,
+    init: Init,
+    dtype: DType,
+    dev: &Device,
+) -> Result<Tensor> {
     let mut rng = Rng::derive(seed, name);
     let t = match init {
         Init::Const(v) => Tensor::full(v as f32, shape, dev)?,
         Init::Randn { mean, stdev } => {
             (rng.randn(shape.clone(), DType::F32, dev)? * stdev)?.affine(1.0, mean)?
         }
-        Init::Uniform { lo, up } => rng.rand(shape.clone(), lo as f32, up as f32, DType::F32, dev)?,
-        Init::Kaiming { dist, fan, non_linearity } => {
+        Init::Uniform { lo, up } => {
+            rng.rand(shape.clone(), lo as f32, up as f32, DType::F32, dev)?
+        }
+        Init::Kaiming {
+            dist,
+            fan,
+            non_linearity,
+        } => {
             let fan = fan.for_shape(shape);
             let std = non_linearity.gain() / (fan as f64).sqrt();
             match dist {
@@ -263,7 +279,8 @@ impl candle_nn::var_builder::SimpleBackend for ParamStore {
                 }
             }
             let trainable = (self.trainable)(name);
-            g.meta.insert(name.to_string(), (s.dims().to_vec(), trainable));
+            g.meta
+                .insert(name.to_string(), (s.dims().to_vec(), trainable));
             return Tensor::zeros((), dtype, dev)?.broadcast_as(s);
         }
         if let Some(v) = g.vars.get(name) {
@@ -334,12 +351,40 @@ mod tests {
         let dev = Device::Cpu;
         let a = ParamStore::new(3, |n| n.starts_with("head"));
         let vb = a.vb(DType::F32, &dev);
-        let x1 = vb.pp("body").get_with_hints(4, "w", Init::Randn { mean: 0., stdev: 1. })?;
-        let y1 = vb.pp("head").get_with_hints(2, "w", Init::Randn { mean: 0., stdev: 1. })?;
+        let x1 = vb.pp("body").get_with_hints(
+            4,
+            "w",
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+        )?;
+        let y1 = vb.pp("head").get_with_hints(
+            2,
+            "w",
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+        )?;
         let b = ParamStore::new(3, |_| false);
         let vb = b.vb(DType::F32, &dev);
-        let y2 = vb.pp("head").get_with_hints(2, "w", Init::Randn { mean: 0., stdev: 1. })?;
-        let x2 = vb.pp("body").get_with_hints(4, "w", Init::Randn { mean: 0., stdev: 1. })?;
+        let y2 = vb.pp("head").get_with_hints(
+            2,
+            "w",
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+        )?;
+        let x2 = vb.pp("body").get_with_hints(
+            4,
+            "w",
+            Init::Randn {
+                mean: 0.,
+                stdev: 1.,
+            },
+        )?;
         assert_eq!(x1.to_vec1::<f32>()?, x2.to_vec1::<f32>()?);
         assert_eq!(y1.to_vec1::<f32>()?, y2.to_vec1::<f32>()?);
         assert_eq!(a.vars().len(), 1);
@@ -364,13 +409,18 @@ mod tests {
     fn loaded_tensors_win_and_missing_ones_are_named() -> anyhow::Result<()> {
         let dev = Device::Cpu;
         let s = ParamStore::all_frozen(0);
-        s.load_tensors(HashMap::from([("a.w".to_string(), Tensor::ones(3, DType::F32, &dev)?)]));
+        s.load_tensors(HashMap::from([(
+            "a.w".to_string(),
+            Tensor::ones(3, DType::F32, &dev)?,
+        )]));
         let vb = s.vb(DType::F32, &dev);
         let a = vb.pp("a").get(3, "w")?;
         assert_eq!(a.to_vec1::<f32>()?, vec![1.0; 3]);
         assert!(vb.pp("a").get(4, "w").is_err(), "shape mismatch must error");
         let _ = vb.pp("b").get(2, "w")?;
-        let err = s.require_loaded(|n| n.starts_with('b'), "ckpt.safetensors").unwrap_err();
+        let err = s
+            .require_loaded(|n| n.starts_with('b'), "ckpt.safetensors")
+            .unwrap_err();
         assert!(err.to_string().contains("b.w"), "{err}");
         Ok(())
     }

@@ -9,7 +9,11 @@ use candle_core::Tensor;
 pub fn save_pair_sheet(real: &Tensor, imagined: &Tensor, path: &Path) -> anyhow::Result<()> {
     let d = real.dims();
     if d.len() != 6 || imagined.dims() != d {
-        anyhow::bail!("expected two (B, V, F, 3, S, S) tensors, got {:?} and {:?}", d, imagined.dims());
+        anyhow::bail!(
+            "expected two (B, V, F, 3, S, S) tensors, got {:?} and {:?}",
+            d,
+            imagined.dims()
+        );
     }
     let (b, v, f, s) = (d[0], d[1], d[2], d[4]);
     let n = v * f;
@@ -24,7 +28,11 @@ pub fn save_pair_sheet(real: &Tensor, imagined: &Tensor, path: &Path) -> anyhow:
                     for x in 0..s {
                         let idx = |c: usize| (((bi * n + fi) * 3 + c) * s + y) * s + x;
                         let px = [0, 1, 2].map(|c| (data[idx(c)] * 255.0).round() as u8);
-                        img.put_pixel((col0 + fi * s + x) as u32, (bi * s + y) as u32, image::Rgb(px));
+                        img.put_pixel(
+                            (col0 + fi * s + x) as u32,
+                            (bi * s + y) as u32,
+                            image::Rgb(px),
+                        );
                     }
                 }
             }
@@ -33,10 +41,14 @@ pub fn save_pair_sheet(real: &Tensor, imagined: &Tensor, path: &Path) -> anyhow:
     if let Some(d) = path.parent() {
         std::fs::create_dir_all(d)?;
     }
-    img.save(path).map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
+    img.save(path)
+        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", path.display()))?;
     Ok(())
 }
 
 fn flat(t: &Tensor, b: usize, n: usize, s: usize) -> anyhow::Result<Vec<f32>> {
-    Ok(t.clamp(0f32, 1f32)?.reshape((b * n * 3 * s * s,))?.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?)
+    Ok(t.clamp(0f32, 1f32)?
+        .reshape((b * n * 3 * s * s,))?
+        .to_dtype(candle_core::DType::F32)?
+        .to_vec1::<f32>()?)
 }

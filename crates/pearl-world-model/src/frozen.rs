@@ -22,9 +22,9 @@ impl Module for FrozenAwareLinear {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use candle_core::Var;
     use candle_core::{DType, Device};
     use pearl_nn::linear::matmul_t;
-    use candle_core::Var;
     use pearl_nn::rng::Rng;
 
     #[test]

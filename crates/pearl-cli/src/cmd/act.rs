@@ -27,7 +27,9 @@ pub struct ActArgs {
 
 pub fn run(a: ActArgs) -> anyhow::Result<()> {
     if !a.random_init {
-        anyhow::bail!("`pearl act` needs --random-init (checkpoint loading: use `pearl serve --checkpoint`)");
+        anyhow::bail!(
+            "`pearl act` needs --random-init (checkpoint loading: use `pearl serve --checkpoint`)"
+        );
     }
     if !a.synthetic_obs {
         anyhow::bail!("`pearl act` reads a generated observation only: pass --synthetic-obs");
@@ -39,7 +41,15 @@ pub fn run(a: ActArgs) -> anyhow::Result<()> {
     let k = a.k.unwrap_or(cfg.refine.k);
     let mut rng = Rng::new(a.seed);
     let input = synthetic_input(&cfg, 1, 12, &mut rng, &dev)?;
-    let out = policy.forward(&input, ForwardOptions { k, train: false, plan_noise: true }, &mut rng)?;
+    let out = policy.forward(
+        &input,
+        ForwardOptions {
+            k,
+            train: false,
+            plan_noise: true,
+        },
+        &mut rng,
+    )?;
     let actions = out.actions.squeeze(0)?.to_vec2::<f32>()?;
     if a.json {
         println!("{}", serde_json::json!({ "actions": actions, "k": k }));

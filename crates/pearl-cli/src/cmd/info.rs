@@ -29,7 +29,13 @@ pub fn run(a: InfoArgs) -> anyhow::Result<()> {
     println!("schedule {}", info["schedule"]);
     println!(
         "K {}  H {}  action_dim {}  proprio {}x{}  image {} px  cameras {}",
-        info["k"], info["horizon"], info["action_dim"], info["proprio_history"], info["proprio_dim"], info["image_size"], info["cameras"]
+        info["k"],
+        info["horizon"],
+        info["action_dim"],
+        info["proprio_history"],
+        info["proprio_dim"],
+        info["image_size"],
+        info["cameras"]
     );
     Ok(())
 }

@@ -71,14 +71,24 @@ pub struct PearlRunner {
 
 /// Read OFT's `dataset_statistics.json` (first dataset entry) into the two normalisers.
 pub fn normalizers_from_oft(path: &Path) -> anyhow::Result<(BoundsQ99, BoundsQ99)> {
-    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).with_context(|| format!("cannot read {}", path.display()))?)
-        .with_context(|| format!("{} is not JSON", path.display()))?;
-    let entry = v.as_object().and_then(|m| m.values().next()).ok_or_else(|| anyhow::anyhow!("{}: no dataset entry", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(
+        &std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?,
+    )
+    .with_context(|| format!("{} is not JSON", path.display()))?;
+    let entry = v
+        .as_object()
+        .and_then(|m| m.values().next())
+        .ok_or_else(|| anyhow::anyhow!("{}: no dataset entry", path.display()))?;
     let vecf = |x: &serde_json::Value, k: &str| -> anyhow::Result<Vec<f32>> {
         x[k].as_array()
             .ok_or_else(|| anyhow::anyhow!("{}: missing `{k}`", path.display()))?
             .iter()
-            .map(|e| e.as_f64().map(|f| f as f32).ok_or_else(|| anyhow::anyhow!("{}: `{k}` is not numeric", path.display())))
+            .map(|e| {
+                e.as_f64()
+                    .map(|f| f as f32)
+                    .ok_or_else(|| anyhow::anyhow!("{}: `{k}` is not numeric", path.display()))
+            })
             .collect()
     };
     let a = &entry["action"];
@@ -88,7 +98,10 @@ pub fn normalizers_from_oft(path: &Path) -> anyhow::Result<(BoundsQ99, BoundsQ99
         None => vec![true; vecf(a, "q01")?.len()],
     };
     let pd = vecf(p, "q01")?.len();
-    Ok((BoundsQ99::new(vecf(p, "q01")?, vecf(p, "q99")?, vec![true; pd])?, BoundsQ99::new(vecf(a, "q01")?, vecf(a, "q99")?, mask)?))
+    Ok((
+        BoundsQ99::new(vecf(p, "q01")?, vecf(p, "q99")?, vec![true; pd])?,
+        BoundsQ99::new(vecf(a, "q01")?, vecf(a, "q99")?, mask)?,
+    ))
 }
 
 fn camera_name(key: &str) -> String {
@@ -99,7 +112,11 @@ impl PearlRunner {
     pub fn load(a: &ServeArgs) -> anyhow::Result<Self> {
         let device = Device::Cpu;
         let (policy, cfg, tokenizer, norms) = if let Some(dir) = &a.checkpoint {
-            let dir = if dir.join(checkpoint::CONFIG_FILE).exists() { dir.clone() } else { dir.join("checkpoint") };
+            let dir = if dir.join(checkpoint::CONFIG_FILE).exists() {
+                dir.clone()
+            } else {
+                dir.join("checkpoint")
+            };
             let loaded = checkpoint::load(&dir, None, |_| false, DType::F32, &device)?;
             let tok = PromptTokenizer::word_level(dir.join(TOKENIZER_FILE))
                 .or_else(|_| PromptTokenizer::openvla(dir.join(TOKENIZER_FILE)))
@@ -108,10 +125,16 @@ impl PearlRunner {
             (loaded.policy, loaded.cfg, tok, norms)
         } else if a.random_init {
             let mut cfg = PearlConfig::preset(&a.preset)?;
-            cfg = cfg.clone().with_dims(a.action_dim.unwrap_or(cfg.action_head.action_dim), a.state_dim.unwrap_or(cfg.proprio.state_dim));
+            cfg = cfg.clone().with_dims(
+                a.action_dim.unwrap_or(cfg.action_head.action_dim),
+                a.state_dim.unwrap_or(cfg.proprio.state_dim),
+            );
             let dir = tempfile_dir()?;
             let tok_path = dir.join(TOKENIZER_FILE);
-            let words = ["pick up the object and place it in the basket".to_string(), "push the puck to the goal".to_string()];
+            let words = [
+                "pick up the object and place it in the basket".to_string(),
+                "push the puck to the goal".to_string(),
+            ];
             build_word_level(&words, &openvla_prompt("{instruction}"), &tok_path)?;
             let tok = PromptTokenizer::word_level(&tok_path)?;
             cfg = cfg.with_vocab(tok.vocab_size());
@@ -126,10 +149,23 @@ impl PearlRunner {
         };
         let k = a.k.unwrap_or(cfg.refine.k);
         if k > cfg.refine.timesteps.len() {
-            anyhow::bail!("--k {k} exceeds the {} residual timesteps of this checkpoint", cfg.refine.timesteps.len());
+            anyhow::bail!(
+                "--k {k} exceeds the {} residual timesteps of this checkpoint",
+                cfg.refine.timesteps.len()
+            );
         }
         let bos_id = cfg.backbone.llm.bos_token_id;
-        Ok(Self { policy, cfg, tokenizer, proprio_norm: norms.0, action_norm: norms.1, k, seed: a.seed, bos_id, device })
+        Ok(Self {
+            policy,
+            cfg,
+            tokenizer,
+            proprio_norm: norms.0,
+            action_norm: norms.1,
+            k,
+            seed: a.seed,
+            bos_id,
+            device,
+        })
     }
 
     fn images_tensor(&self, batch: &[pearl_serve::PolicyInput]) -> anyhow::Result<Tensor> {
@@ -141,14 +177,21 @@ impl PearlRunner {
                 anyhow::bail!("expected {cams} camera images, got {}", item.images.len());
             }
             for im in &item.images {
-                let rgb = image::RgbImage::from_raw(im.width as u32, im.height as u32, im.data.clone())
-                    .ok_or_else(|| anyhow::anyhow!("image buffer does not match {}x{}", im.width, im.height))?;
+                let rgb =
+                    image::RgbImage::from_raw(im.width as u32, im.height as u32, im.data.clone())
+                        .ok_or_else(|| {
+                        anyhow::anyhow!("image buffer does not match {}x{}", im.width, im.height)
+                    })?;
                 // OFT's evaluation preprocessing: the 90%-area centre crop resized back.
                 let f = center_crop(&ImageF32::from_rgb(&rgb, s), 0.9);
                 data.extend_from_slice(&f.data);
             }
         }
-        Ok(Tensor::from_vec(data, (batch.len(), cams, 3, s, s), &self.device)?)
+        Ok(Tensor::from_vec(
+            data,
+            (batch.len(), cams, 3, s, s),
+            &self.device,
+        )?)
     }
 }
 
@@ -172,7 +215,10 @@ impl PolicyRunner for PearlRunner {
         }
     }
 
-    fn infer_batch(&self, batch: &[pearl_serve::PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
+    fn infer_batch(
+        &self,
+        batch: &[pearl_serve::PolicyInput],
+    ) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
         let (p, d) = (self.cfg.proprio.history, self.cfg.proprio.state_dim);
         let mut hist = Vec::with_capacity(batch.len() * p * d);
         let mut rows = Vec::with_capacity(batch.len());
@@ -185,9 +231,23 @@ impl PolicyRunner for PearlRunner {
             rows.push(self.tokenizer.encode(&item.prompt)?);
         }
         let proprio = Tensor::from_vec(hist, (batch.len(), p, d), &self.device)?;
-        let input = PolicyInput::from_prompt_rows(self.images_tensor(batch)?, proprio, &rows, self.bos_id, self.tokenizer.pad_id())?;
+        let input = PolicyInput::from_prompt_rows(
+            self.images_tensor(batch)?,
+            proprio,
+            &rows,
+            self.bos_id,
+            self.tokenizer.pad_id(),
+        )?;
         let mut rng = Rng::new(self.seed);
-        let out = self.policy.forward(&input, ForwardOptions { k: self.k, train: false, plan_noise: true }, &mut rng)?;
+        let out = self.policy.forward(
+            &input,
+            ForwardOptions {
+                k: self.k,
+                train: false,
+                plan_noise: true,
+            },
+            &mut rng,
+        )?;
         let acts = out.actions.to_vec3::<f32>()?;
         acts.into_iter()
             .map(|chunk| {
@@ -217,7 +277,11 @@ pub fn run(a: ServeArgs) -> anyhow::Result<()> {
         let listener = tokio::net::TcpListener::bind((a.host.as_str(), a.port))
             .await
             .with_context(|| format!("cannot listen on {}:{}", a.host, a.port))?;
-        eprintln!("pearl serve: listening on {} (K = {})", listener.local_addr()?, runner.k);
+        eprintln!(
+            "pearl serve: listening on {} (K = {})",
+            listener.local_addr()?,
+            runner.k
+        );
         pearl_serve::serve(runner, cfg, listener).await
     })
 }

@@ -122,7 +122,11 @@ fn optimisation(a: &StageArgs, cfg: &pearl_model::PearlConfig) -> Optimisation {
     let lr = a.lr.unwrap_or(t.lr);
     let warmup = a.warmup.unwrap_or(t.warmup_steps as u64);
     Optimisation {
-        adamw: AdamWConfig { lr, weight_decay: t.weight_decay, ..AdamWConfig::default() },
+        adamw: AdamWConfig {
+            lr,
+            weight_decay: t.weight_decay,
+            ..AdamWConfig::default()
+        },
         schedule: LrSchedule::new(lr, warmup.min(a.steps), a.steps),
         grad_clip: t.grad_clip,
         batch_size: a.batch_size.unwrap_or(t.batch_size),
@@ -172,7 +176,15 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
             "`pearl train` needs a trained world model (--world-model RUN_DIR from `pearl train-wm`); pass --allow-untrained-wm to train against a freshly initialised one"
         ),
     };
-    let stage = SftStage::new(&cfg, wm, a.seed, &a.out, data.bos_id, data.pad_id, &a.device)?;
+    let stage = SftStage::new(
+        &cfg,
+        wm,
+        a.seed,
+        &a.out,
+        data.bos_id,
+        data.pad_id,
+        &a.device,
+    )?;
     runner::run(&stage, &data, &a, optimisation(&a, &cfg))?;
     finish(&a)
 }

@@ -17,13 +17,28 @@ pub struct WorldQueryProjector {
 }
 
 impl WorldQueryProjector {
-    pub fn new(dim: usize, cond_dim: usize, slots: usize, heads: usize, vb: VarBuilder) -> Result<Self> {
-        if cond_dim % slots != 0 {
-            candle_core::bail!("condition width {cond_dim} is not divisible into {slots} query slots");
+    pub fn new(
+        dim: usize,
+        cond_dim: usize,
+        slots: usize,
+        heads: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
+        if !cond_dim.is_multiple_of(slots) {
+            candle_core::bail!(
+                "condition width {cond_dim} is not divisible into {slots} query slots"
+            );
         }
         Ok(Self {
             norm: LayerNorm::new(dim, 1e-5, vb.pp("norm"))?,
-            slots: vb.get_with_hints((slots, dim), "slots", Init::Randn { mean: 0.0, stdev: 0.02 })?,
+            slots: vb.get_with_hints(
+                (slots, dim),
+                "slots",
+                Init::Randn {
+                    mean: 0.0,
+                    stdev: 0.02,
+                },
+            )?,
             attn: MultiHeadAttention::new(dim, dim, cond_dim / slots, heads, vb.pp("attn"))?,
         })
     }
@@ -32,9 +47,15 @@ impl WorldQueryProjector {
     pub fn forward_t(&self, tokens: &Tensor, train: bool) -> Result<Tensor> {
         let b = tokens.dim(0)?;
         let (s, d) = self.slots.dims2()?;
-        let q = self.slots.unsqueeze(0)?.broadcast_as((b, s, d))?.contiguous()?;
+        let q = self
+            .slots
+            .unsqueeze(0)?
+            .broadcast_as((b, s, d))?
+            .contiguous()?;
         let kv = self.norm.forward_t(tokens, train)?;
-        self.attn.forward_t(&q, Some(&kv), None, train)?.flatten_from(1)
+        self.attn
+            .forward_t(&q, Some(&kv), None, train)?
+            .flatten_from(1)
     }
 }
 
@@ -49,11 +70,17 @@ pub struct WorldQueryComposer {
 
 impl WorldQueryComposer {
     pub fn new(cfg: &super::RefineConfig, cond_dim: usize, vb: VarBuilder) -> Result<Self> {
-        let mk = |name: &str| WorldQueryProjector::new(cfg.dim, cond_dim, cfg.query_slots, cfg.heads, vb.pp(name));
+        let mk = |name: &str| {
+            WorldQueryProjector::new(cfg.dim, cond_dim, cfg.query_slots, cfg.heads, vb.pp(name))
+        };
         Ok(Self {
             p_vis: mk("visual_projector")?,
             p_plan: mk("plan_projector")?,
-            beta: vb.pp("composer").get_with_hints(cfg.timesteps.len(), "beta", Init::Const(cfg.beta_init))?,
+            beta: vb.pp("composer").get_with_hints(
+                cfg.timesteps.len(),
+                "beta",
+                Init::Const(cfg.beta_init),
+            )?,
         })
     }
 
@@ -64,7 +91,13 @@ impl WorldQueryComposer {
 
     /// `q_k = q_anchor + beta_k P_plan(z_k)`. `beta_index` is k, except for CRG-PRL's extra
     /// reward-only call after the last round, which reuses beta_{K-1} (App. B.3).
-    pub fn query(&self, q_anchor: &Tensor, z_k: &Tensor, beta_index: usize, train: bool) -> Result<Tensor> {
+    pub fn query(
+        &self,
+        q_anchor: &Tensor,
+        z_k: &Tensor,
+        beta_index: usize,
+        train: bool,
+    ) -> Result<Tensor> {
         let beta = self.beta.narrow(0, beta_index, 1)?;
         q_anchor + self.p_plan.forward_t(z_k, train)?.broadcast_mul(&beta)?
     }

@@ -25,15 +25,27 @@ pub struct FutureEncoder {
 
 impl FutureEncoder {
     /// `patch_dim`/`num_patches`: the world model's latent patch layout.
-    pub fn new(cfg: &super::RefineConfig, patch_dim: usize, num_patches: usize, vb: VarBuilder) -> Result<Self> {
+    pub fn new(
+        cfg: &super::RefineConfig,
+        patch_dim: usize,
+        num_patches: usize,
+        vb: VarBuilder,
+    ) -> Result<Self> {
         let blocks = (0..cfg.future_layers)
             .map(|i| EncoderBlock::new(cfg.dim, cfg.heads, cfg.mlp_ratio, vb.pp("blocks").pp(i)))
             .collect::<Result<Vec<_>>>()?;
-        let std = Init::Randn { mean: 0.0, stdev: 0.02 };
+        let std = Init::Randn {
+            mean: 0.0,
+            stdev: 0.02,
+        };
         Ok(Self {
             input: Linear::new(patch_dim, cfg.dim, true, vb.pp("input_proj"))?,
             pos: vb.get_with_hints((num_patches, cfg.dim), "pos_embed", std)?,
-            summary: vb.get_with_hints((cfg.future_summary_tokens, cfg.dim), "summary_tokens", std)?,
+            summary: vb.get_with_hints(
+                (cfg.future_summary_tokens, cfg.dim),
+                "summary_tokens",
+                std,
+            )?,
             blocks,
             norm: LayerNorm::new(cfg.dim, 1e-5, vb.pp("norm"))?,
         })
@@ -49,7 +61,9 @@ impl FutureEncoder {
         for blk in &self.blocks {
             h = blk.forward_t(&h, None, train)?;
         }
-        let tokens = self.norm.forward_t(&h.narrow(1, 0, s)?.contiguous()?, train)?;
+        let tokens = self
+            .norm
+            .forward_t(&h.narrow(1, 0, s)?.contiguous()?, train)?;
         let pooled = tokens.mean(D::Minus2)?;
         Ok(FutureSummary { tokens, pooled })
     }

@@ -23,7 +23,13 @@ pub struct RefineNet {
 
 impl RefineNet {
     pub fn new(cfg: &super::RefineConfig, vb: VarBuilder) -> Result<Self> {
-        let dims = BlockDims { dim: cfg.dim, memory_dim: cfg.dim, cond_dim: cfg.dim, heads: cfg.heads, mlp_ratio: cfg.mlp_ratio };
+        let dims = BlockDims {
+            dim: cfg.dim,
+            memory_dim: cfg.dim,
+            cond_dim: cfg.dim,
+            heads: cfg.heads,
+            mlp_ratio: cfg.mlp_ratio,
+        };
         let layers = (0..cfg.refine_layers)
             .map(|i| AdaLnBlock::new(dims, cfg.modulation_init_std, vb.pp("layers").pp(i)))
             .collect::<Result<Vec<_>>>()?;
@@ -36,16 +42,30 @@ impl RefineNet {
     }
 
     /// Sinusoidal round embedding `e_k` of the residual timestep t_k: (B, D).
-    pub fn round_embedding(&self, t_k: usize, batch: usize, dev: &candle_core::Device) -> Result<Tensor> {
+    pub fn round_embedding(
+        &self,
+        t_k: usize,
+        batch: usize,
+        dev: &candle_core::Device,
+    ) -> Result<Tensor> {
         sinusoidal(&vec![t_k as f32; batch], self.dim, 10000.0, dev)
     }
 
     /// `z_k`: (B, 8, D); `s_k`: the future summary; `z_vis`: (B, 4, D) read-only grounding tokens,
     /// part of the cross-attention memory so that the residual sees the whole state
     /// x_k = (z_vis, z_k, o_k, k) of App. B.1; `t_k`: the round's residual timestep.
-    pub fn forward_t(&self, z_k: &Tensor, s_k: &FutureSummary, z_vis: &Tensor, t_k: usize, train: bool) -> Result<Tensor> {
+    pub fn forward_t(
+        &self,
+        z_k: &Tensor,
+        s_k: &FutureSummary,
+        z_vis: &Tensor,
+        t_k: usize,
+        train: bool,
+    ) -> Result<Tensor> {
         let b = z_k.dim(0)?;
-        let e_k = self.round_embedding(t_k, b, z_k.device())?.to_dtype(z_k.dtype())?;
+        let e_k = self
+            .round_embedding(t_k, b, z_k.device())?
+            .to_dtype(z_k.dtype())?;
         let cond = (&s_k.pooled + e_k)?;
         let memory = Tensor::cat(&[&s_k.tokens, z_vis], 1)?;
         let mut h = z_k.clone();

@@ -58,7 +58,13 @@ pub struct RefinementLoop {
 impl RefinementLoop {
     /// `o_k = WM_frozen(q_k; eps_o)` (Sec. 3.2, Eq. (3)); gradients flow back into `q_k` unless
     /// `detach_world_model` is set.
-    pub fn imagine(&self, wm: &dyn LatentWorldModel, q_k: &Tensor, noise: &RolloutNoise, train: bool) -> Result<Tensor> {
+    pub fn imagine(
+        &self,
+        wm: &dyn LatentWorldModel,
+        q_k: &Tensor,
+        noise: &RolloutNoise,
+        train: bool,
+    ) -> Result<Tensor> {
         let o = wm.imagine(q_k, noise, train)?;
         if self.detach_world_model {
             Ok(o.detach())
@@ -69,13 +75,22 @@ impl RefinementLoop {
 
     /// `s_k = FutureEncoder(o_k)` over the world model's latent patch tokens.
     pub fn summarize(&self, o_k: &Tensor, train: bool) -> Result<FutureSummary> {
-        self.future_encoder.forward_t(&patchify(o_k, self.patch)?, train)
+        self.future_encoder
+            .forward_t(&patchify(o_k, self.patch)?, train)
     }
 
     /// The residual policy mean `mu(x_k) = RefineNet(z_k, s_k, e_k)` at state
     /// x_k = (z_vis, z_k, o_k, k) (App. B.1).
-    pub fn residual(&self, z_vis: &Tensor, z_k: &Tensor, s_k: &FutureSummary, k: usize, train: bool) -> Result<Tensor> {
-        self.refine_net.forward_t(z_k, s_k, z_vis, self.schedule.timestep(k), train)
+    pub fn residual(
+        &self,
+        z_vis: &Tensor,
+        z_k: &Tensor,
+        s_k: &FutureSummary,
+        k: usize,
+        train: bool,
+    ) -> Result<Tensor> {
+        self.refine_net
+            .forward_t(z_k, s_k, z_vis, self.schedule.timestep(k), train)
     }
 
     /// One round k from `z_k`.
@@ -94,7 +109,14 @@ impl RefinementLoop {
         let o = self.imagine(wm, &q, noise, train)?;
         let s = self.summarize(&o, train)?;
         let delta = self.residual(z_vis, z_k, &s, k, train)?;
-        Ok(RoundTrace { k, z: z_k.clone(), q, o, s, delta })
+        Ok(RoundTrace {
+            k,
+            z: z_k.clone(),
+            q,
+            o,
+            s,
+            delta,
+        })
     }
 
     /// Run K rounds from `z_0`. The same observation-noise template `noise` is used in every
@@ -120,11 +142,19 @@ impl RefinementLoop {
         let mut z = z_0.clone();
         let mut rounds = Vec::with_capacity(k_rounds);
         for k in 0..k_rounds {
-            let noise = noise.ok_or_else(|| candle_core::Error::Msg("K > 0 needs a rollout-noise template".into()))?;
+            let noise = noise.ok_or_else(|| {
+                candle_core::Error::Msg("K > 0 needs a rollout-noise template".into())
+            })?;
             let r = self.round(wm, z_vis, &q_anchor, &z, k, noise, train)?;
             z = self.schedule.write_back_update(&z, &r.delta, k)?;
             rounds.push(r);
         }
-        Ok(RefineTrace { z_vis: z_vis.clone(), z_tilde0: z_tilde0.clone(), q_anchor, rounds, z_final: z })
+        Ok(RefineTrace {
+            z_vis: z_vis.clone(),
+            z_tilde0: z_tilde0.clone(),
+            q_anchor,
+            rounds,
+            z_final: z,
+        })
     }
 }

@@ -20,10 +20,17 @@ impl RefineSchedule {
         let abar = squaredcos_cap_v2_alphas_cumprod(cfg.schedule_steps);
         for &t in cfg.timesteps.iter().chain([&cfg.plan_noise_t]) {
             if t >= abar.len() {
-                anyhow::bail!("refinement timestep {t} is outside the {}-step schedule", abar.len());
+                anyhow::bail!(
+                    "refinement timestep {t} is outside the {}-step schedule",
+                    abar.len()
+                );
             }
         }
-        Ok(Self { abar, plan_noise_t: cfg.plan_noise_t, timesteps: cfg.timesteps.clone() })
+        Ok(Self {
+            abar,
+            plan_noise_t: cfg.plan_noise_t,
+            timesteps: cfg.timesteps.clone(),
+        })
     }
 
     /// Largest K this schedule supports.
@@ -47,7 +54,9 @@ impl RefineSchedule {
     }
 
     pub fn write_backs(&self) -> Vec<f64> {
-        (0..self.timesteps.len()).map(|k| self.write_back(k)).collect()
+        (0..self.timesteps.len())
+            .map(|k| self.write_back(k))
+            .collect()
     }
 
     pub fn timesteps(&self) -> &[usize] {
@@ -78,7 +87,11 @@ mod tests {
     #[test]
     fn matches_the_paper_schedule() -> anyhow::Result<()> {
         let s = RefineSchedule::new(&RefineConfig::paper())?;
-        assert!((s.plan_noise_std() - 0.089).abs() < 0.004, "{}", s.plan_noise_std());
+        assert!(
+            (s.plan_noise_std() - 0.089).abs() < 0.004,
+            "{}",
+            s.plan_noise_std()
+        );
         for (w, p) in s.write_backs().iter().zip([0.169, 0.138, 0.106, 0.072]) {
             assert!((w - p).abs() < 0.004, "{w} vs {p}");
         }
@@ -90,7 +103,10 @@ mod tests {
 
     #[test]
     fn out_of_range_timestep_is_an_error() {
-        let cfg = RefineConfig { timesteps: vec![1000], ..RefineConfig::paper() };
+        let cfg = RefineConfig {
+            timesteps: vec![1000],
+            ..RefineConfig::paper()
+        };
         assert!(RefineSchedule::new(&cfg).is_err());
     }
 }

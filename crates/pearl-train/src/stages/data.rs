@@ -33,7 +33,10 @@ pub struct DataSetup {
 /// Open the dataset, size the config to it, build (small preset) or load the tokenizer, and
 /// write `dataset_statistics.json` + `tokenizer.json` into `artifacts_dir`.
 pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup> {
-    let ds = Arc::new(LeRobotDataset::open(&args.dataset).with_context(|| format!("opening dataset {}", args.dataset.display()))?);
+    let ds = Arc::new(
+        LeRobotDataset::open(&args.dataset)
+            .with_context(|| format!("opening dataset {}", args.dataset.display()))?,
+    );
     let base = PearlConfig::preset(&args.preset)?;
     let spec = SampleSpec {
         image_size: base.image_size,
@@ -46,8 +49,12 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
     };
     let (proprio_norm, action_norm) = pearl_data::normalizers(&ds, &spec, None)?;
     std::fs::create_dir_all(artifacts_dir)?;
-    let stats = pearl_data::oft_statistics_json(&ds, "pearl", &spec.action_key, &spec.state_key, None)?;
-    std::fs::write(artifacts_dir.join(STATS_FILE), serde_json::to_string_pretty(&stats)?)?;
+    let stats =
+        pearl_data::oft_statistics_json(&ds, "pearl", &spec.action_key, &spec.state_key, None)?;
+    std::fs::write(
+        artifacts_dir.join(STATS_FILE),
+        serde_json::to_string_pretty(&stats)?,
+    )?;
     let tok_path = artifacts_dir.join(TOKENIZER_FILE);
     let tokenizer = if base.preset == "small" {
         build_word_level(ds.tasks(), &openvla_prompt("{instruction}"), &tok_path)?;
@@ -55,7 +62,10 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
     } else {
         let src = args.dataset.join(TOKENIZER_FILE);
         let t = PromptTokenizer::openvla(&src).with_context(|| {
-            format!("the openvla-7b preset needs LLaMA-2's tokenizer.json at {}", src.display())
+            format!(
+                "the openvla-7b preset needs LLaMA-2's tokenizer.json at {}",
+                src.display()
+            )
         })?;
         std::fs::copy(&src, &tok_path)?;
         t
@@ -73,7 +83,18 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
     let (train_eps, val_eps) = split_episodes(ds.num_episodes(), args.val_fraction, args.seed);
     let train_rows = rows_of_episodes(&ds, &train_eps);
     let val_rows = rows_of_episodes(&ds, &val_eps);
-    Ok(DataSetup { ds, spec, proprio_norm, action_norm, tokenizer: Arc::new(tokenizer), train_rows, val_rows, cfg, bos_id, pad_id })
+    Ok(DataSetup {
+        ds,
+        spec,
+        proprio_norm,
+        action_norm,
+        tokenizer: Arc::new(tokenizer),
+        train_rows,
+        val_rows,
+        cfg,
+        bos_id,
+        pad_id,
+    })
 }
 
 impl DataSetup {
@@ -90,7 +111,12 @@ impl DataSetup {
 
     /// The training loader positioned at `start_step` (batches are a function of the step, so a
     /// resumed run sees the same data).
-    pub fn train_loader(&self, args: &StageArgs, batch: usize, start_step: u64) -> anyhow::Result<Loader> {
+    pub fn train_loader(
+        &self,
+        args: &StageArgs,
+        batch: usize,
+        start_step: u64,
+    ) -> anyhow::Result<Loader> {
         let cfg = LoaderConfig {
             batch_size: batch,
             workers: args.workers,
@@ -99,19 +125,34 @@ impl DataSetup {
             steps: Some(args.steps.saturating_sub(start_step)),
             start_step,
         };
-        Loader::new(self.builder(ImageMode::Train(AugmentConfig::default()))?, self.train_rows.clone(), cfg)
+        Loader::new(
+            self.builder(ImageMode::Train(AugmentConfig::default()))?,
+            self.train_rows.clone(),
+            cfg,
+        )
     }
 
     /// A fixed set of validation batches (evaluation preprocessing).
-    pub fn val_batches(&self, args: &StageArgs, batch: usize) -> anyhow::Result<Vec<pearl_data::loader::Batch>> {
+    pub fn val_batches(
+        &self,
+        args: &StageArgs,
+        batch: usize,
+    ) -> anyhow::Result<Vec<pearl_data::loader::Batch>> {
         if self.val_rows.is_empty() || args.val_batches == 0 {
             return Ok(vec![]);
         }
         let b = self.builder(ImageMode::Eval)?;
         let mut out = vec![];
         for i in 0..args.val_batches {
-            let rows: Vec<usize> = (0..batch).map(|j| self.val_rows[(i * batch + j * 7919) % self.val_rows.len()]).collect();
-            out.push(pearl_data::loader::build_batch(&b, i as u64, &rows, args.seed ^ 0x5eed)?);
+            let rows: Vec<usize> = (0..batch)
+                .map(|j| self.val_rows[(i * batch + j * 7919) % self.val_rows.len()])
+                .collect();
+            out.push(pearl_data::loader::build_batch(
+                &b,
+                i as u64,
+                &rows,
+                args.seed ^ 0x5eed,
+            )?);
         }
         Ok(out)
     }

@@ -31,7 +31,12 @@ pub trait Stage {
     /// File (inside a checkpoint directory) holding the trainable weights.
     fn weights_file(&self) -> &'static str;
     /// Loss to minimise at optimizer step `step` (0-based) and named terms to log.
-    fn loss(&self, batch: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<(Tensor, Vec<(String, f64)>)>;
+    fn loss(
+        &self,
+        batch: &BatchTensors,
+        step: u64,
+        rng: &mut Rng,
+    ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)>;
     /// Validation loss (no gradient needed).
     fn val_loss(&self, batch: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64>;
     /// Write weights and artifacts into the fresh directory `dir`.
@@ -67,7 +72,12 @@ fn step_rng(seed: u64, step: u64) -> Rng {
 }
 
 /// Save into `run_dir/checkpoint` atomically: write a sibling temp dir, then swap it in.
-fn save_checkpoint(stage: &dyn Stage, opt: &AdamW, state: &TrainerState, run_dir: &Path) -> anyhow::Result<()> {
+fn save_checkpoint(
+    stage: &dyn Stage,
+    opt: &AdamW,
+    state: &TrainerState,
+    run_dir: &Path,
+) -> anyhow::Result<()> {
     let tmp = run_dir.join(format!(".{CHECKPOINT_DIR}.tmp"));
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
@@ -75,7 +85,10 @@ fn save_checkpoint(stage: &dyn Stage, opt: &AdamW, state: &TrainerState, run_dir
     std::fs::create_dir_all(&tmp)?;
     stage.save(&tmp, state.step)?;
     candle_core::safetensors::save(&opt.state()?, tmp.join(OPTIMIZER_FILE))?;
-    std::fs::write(tmp.join(TRAINER_STATE_FILE), serde_json::to_string_pretty(state)?)?;
+    std::fs::write(
+        tmp.join(TRAINER_STATE_FILE),
+        serde_json::to_string_pretty(state)?,
+    )?;
     let dst = checkpoint_dir(run_dir);
     let old = run_dir.join(format!(".{CHECKPOINT_DIR}.old"));
     if dst.exists() {
@@ -96,25 +109,42 @@ fn resume(stage: &dyn Stage, opt: &mut AdamW, run_dir: &Path) -> anyhow::Result<
     let dir = checkpoint_dir(run_dir);
     let st_path = dir.join(TRAINER_STATE_FILE);
     let st: TrainerState = serde_json::from_str(
-        &std::fs::read_to_string(&st_path).with_context(|| format!("cannot resume: {} is missing", st_path.display()))?,
+        &std::fs::read_to_string(&st_path)
+            .with_context(|| format!("cannot resume: {} is missing", st_path.display()))?,
     )
     .with_context(|| format!("invalid {}", st_path.display()))?;
     if st.stage != stage.name() {
-        anyhow::bail!("cannot resume a `{}` run as `{}` ({})", st.stage, stage.name(), dir.display());
+        anyhow::bail!(
+            "cannot resume a `{}` run as `{}` ({})",
+            st.stage,
+            stage.name(),
+            dir.display()
+        );
     }
     let w = dir.join(stage.weights_file());
-    let tensors = candle_core::safetensors::load(&w, &candle_core::Device::Cpu).with_context(|| format!("cannot read {}", w.display()))?;
+    let tensors = candle_core::safetensors::load(&w, &candle_core::Device::Cpu)
+        .with_context(|| format!("cannot read {}", w.display()))?;
     for (name, _) in stage.store().vars() {
-        let t = tensors.get(&name).ok_or_else(|| anyhow::anyhow!("missing tensor `{name}` in {}", w.display()))?;
+        let t = tensors
+            .get(&name)
+            .ok_or_else(|| anyhow::anyhow!("missing tensor `{name}` in {}", w.display()))?;
         stage.store().set_var(&name, t)?;
     }
     let o = dir.join(OPTIMIZER_FILE);
-    opt.load_state(&candle_core::safetensors::load(&o, &candle_core::Device::Cpu).with_context(|| format!("cannot read {}", o.display()))?)?;
+    opt.load_state(
+        &candle_core::safetensors::load(&o, &candle_core::Device::Cpu)
+            .with_context(|| format!("cannot read {}", o.display()))?,
+    )?;
     Ok(st.step)
 }
 
 /// Train `stage` for `args.steps` optimizer steps (continuing a checkpoint with `--resume`).
-pub fn run(stage: &dyn Stage, setup: &DataSetup, args: &StageArgs, o: Optimisation) -> anyhow::Result<()> {
+pub fn run(
+    stage: &dyn Stage,
+    setup: &DataSetup,
+    args: &StageArgs,
+    o: Optimisation,
+) -> anyhow::Result<()> {
     let run_dir = &args.out;
     std::fs::create_dir_all(run_dir)?;
     let vars = stage.store().vars();
@@ -138,9 +168,16 @@ pub fn run(stage: &dyn Stage, setup: &DataSetup, args: &StageArgs, o: Optimisati
         None => 0,
     };
     if start >= args.steps {
-        anyhow::bail!("checkpoint is at step {start}, nothing to do for --steps {}", args.steps);
+        anyhow::bail!(
+            "checkpoint is at step {start}, nothing to do for --steps {}",
+            args.steps
+        );
     }
-    let mut metrics = if start > 0 { MetricsWriter::resume(run_dir, start)? } else { MetricsWriter::create(run_dir)? };
+    let mut metrics = if start > 0 {
+        MetricsWriter::resume(run_dir, start)?
+    } else {
+        MetricsWriter::create(run_dir)?
+    };
     let val: Vec<BatchTensors> = setup
         .val_batches(args, o.batch_size)?
         .iter()
@@ -177,7 +214,11 @@ pub fn run(stage: &dyn Stage, setup: &DataSetup, args: &StageArgs, o: Optimisati
         let done = step + 1;
         state.step = done;
         if done % args.log_every == 0 || done == args.steps {
-            let mut row: Vec<(String, f64)> = vec![("loss".into(), loss_v), ("lr".into(), lr), ("grad_norm".into(), gnorm)];
+            let mut row: Vec<(String, f64)> = vec![
+                ("loss".into(), loss_v),
+                ("lr".into(), lr),
+                ("grad_norm".into(), gnorm),
+            ];
             row.extend(terms);
             row.push(("samples_per_s".into(), bar.samples_per_sec()));
             row.push(("elapsed_s".into(), t0.elapsed().as_secs_f64()));

@@ -43,7 +43,11 @@ pub fn loss_weights(cfg: &PearlConfig) -> LossWeights {
 pub fn prompt_rows(b: &BatchTensors) -> candle_core::Result<Vec<Vec<u32>>> {
     let ids = b.tokens.to_vec2::<u32>()?;
     let lens = b.token_lens.to_vec1::<u32>()?;
-    Ok(ids.into_iter().zip(lens).map(|(r, n)| r[..n as usize].to_vec()).collect())
+    Ok(ids
+        .into_iter()
+        .zip(lens)
+        .map(|(r, n)| r[..n as usize].to_vec())
+        .collect())
 }
 
 impl SftStage {
@@ -66,9 +70,16 @@ impl SftStage {
         }
         let policy = PearlPolicy::new(cfg, store.vb(DType::F32, dev))?;
         if world_model.is_some() {
-            store.require_loaded(|n| n.starts_with("world_model."), "the world-model checkpoint")?;
+            store.require_loaded(
+                |n| n.starts_with("world_model."),
+                "the world-model checkpoint",
+            )?;
         }
-        let frozen = FrozenSources { backbone: vec![], world_model: world_model.map(|p| std::fs::canonicalize(&p).unwrap_or(p)), init_seed: seed };
+        let frozen = FrozenSources {
+            backbone: vec![],
+            world_model: world_model.map(|p| std::fs::canonicalize(&p).unwrap_or(p)),
+            init_seed: seed,
+        };
         Ok(Self {
             store,
             policy,
@@ -85,11 +96,38 @@ impl SftStage {
         &self.policy
     }
 
-    fn objective(&self, b: &BatchTensors, step: u64, rng: &mut Rng, train: bool) -> anyhow::Result<crate::losses::SftLoss> {
-        let input = PolicyInput::from_prompt_rows(b.images.clone(), b.proprio.clone(), &prompt_rows(b)?, self.bos_id, self.pad_id)?;
-        let out = self.policy.forward(&input, ForwardOptions { k: self.cfg.refine.k, train, plan_noise: true }, rng)?;
+    fn objective(
+        &self,
+        b: &BatchTensors,
+        step: u64,
+        rng: &mut Rng,
+        train: bool,
+    ) -> anyhow::Result<crate::losses::SftLoss> {
+        let input = PolicyInput::from_prompt_rows(
+            b.images.clone(),
+            b.proprio.clone(),
+            &prompt_rows(b)?,
+            self.bos_id,
+            self.pad_id,
+        )?;
+        let out = self.policy.forward(
+            &input,
+            ForwardOptions {
+                k: self.cfg.refine.k,
+                train,
+                plan_noise: true,
+            },
+            rng,
+        )?;
         let q_star = self.policy.teacher_condition(&b.teacher)?;
-        Ok(sft_objective(step, &out.actions, &b.actions, &out.trace.queries(), &q_star, &self.weights)?)
+        Ok(sft_objective(
+            step,
+            &out.actions,
+            &b.actions,
+            &out.trace.queries(),
+            &q_star,
+            &self.weights,
+        )?)
     }
 }
 
@@ -103,9 +141,19 @@ impl Stage for SftStage {
     fn weights_file(&self) -> &'static str {
         checkpoint::WEIGHTS_FILE
     }
-    fn loss(&self, b: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
+    fn loss(
+        &self,
+        b: &BatchTensors,
+        step: u64,
+        rng: &mut Rng,
+    ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
         let l = self.objective(b, step, rng, true)?;
-        let terms = l.scalars()?.into_iter().filter(|(k, _)| *k != "total").map(|(k, v)| (k.to_string(), v)).collect::<Vec<_>>();
+        let terms = l
+            .scalars()?
+            .into_iter()
+            .filter(|(k, _)| *k != "total")
+            .map(|(k, v)| (k.to_string(), v))
+            .collect::<Vec<_>>();
         let mut terms = terms;
         terms.push(("omega".into(), l.omega));
         Ok((l.total, terms))
@@ -116,7 +164,12 @@ impl Stage for SftStage {
         Ok(l.mse.to_dtype(DType::F64)?.to_scalar::<f64>()?)
     }
     fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()> {
-        checkpoint::save(dir, &self.cfg, &self.store, &Manifest::new(step as usize, self.frozen.clone()))?;
+        checkpoint::save(
+            dir,
+            &self.cfg,
+            &self.store,
+            &Manifest::new(step as usize, self.frozen.clone()),
+        )?;
         for f in [STATS_FILE, TOKENIZER_FILE] {
             let src = self.artifacts.join(f);
             if src.exists() {

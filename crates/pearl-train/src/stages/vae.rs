@@ -25,11 +25,25 @@ pub struct VaeStage {
 impl VaeStage {
     pub fn new(cfg: &PearlConfig, seed: u64, dev: &candle_core::Device) -> anyhow::Result<Self> {
         let CodecConfig::Small(vc) = &cfg.world_model.codec else {
-            anyhow::bail!("train-vae trains the small preset's VAE; preset `{}` uses the frozen SDXL VAE", cfg.preset);
+            anyhow::bail!(
+                "train-vae trains the small preset's VAE; preset `{}` uses the frozen SDXL VAE",
+                cfg.preset
+            );
         };
         let store = ParamStore::new(seed, |n| n.starts_with(VAE_PREFIX));
-        let vae = SmallVae::new(vc, store.vb(DType::F32, dev).pp("world_model").pp("obs_encoder").pp("vae"))?;
-        Ok(Self { store, vae, cfg: cfg.clone() })
+        let vae = SmallVae::new(
+            vc,
+            store
+                .vb(DType::F32, dev)
+                .pp("world_model")
+                .pp("obs_encoder")
+                .pp("vae"),
+        )?;
+        Ok(Self {
+            store,
+            vae,
+            cfg: cfg.clone(),
+        })
     }
 
     /// Current camera frames (B * cams, 3, S, S).
@@ -49,9 +63,17 @@ impl Stage for VaeStage {
     fn weights_file(&self) -> &'static str {
         VAE_FILE
     }
-    fn loss(&self, b: &BatchTensors, _step: u64, rng: &mut Rng) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
+    fn loss(
+        &self,
+        b: &BatchTensors,
+        _step: u64,
+        rng: &mut Rng,
+    ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
         let l = self.vae.loss(&Self::frames(b)?, rng)?;
-        Ok((l.total, vec![("recon".into(), l.recon), ("kl".into(), l.kl)]))
+        Ok((
+            l.total,
+            vec![("recon".into(), l.recon), ("kl".into(), l.kl)],
+        ))
     }
     fn val_loss(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64> {
         Ok(self.vae.loss(&Self::frames(b)?, rng)?.recon)

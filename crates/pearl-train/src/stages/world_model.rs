@@ -29,19 +29,37 @@ pub struct WorldModelStage {
 pub fn stage_file(run_dir: &Path, file: &str) -> anyhow::Result<PathBuf> {
     let p = checkpoint_dir(run_dir).join(file);
     if !p.exists() {
-        anyhow::bail!("{} not found: is {} a finished run of the right stage?", p.display(), run_dir.display());
+        anyhow::bail!(
+            "{} not found: is {} a finished run of the right stage?",
+            p.display(),
+            run_dir.display()
+        );
     }
     Ok(p)
 }
 
 impl WorldModelStage {
     /// `vae_run`: the `train-vae` run whose VAE stays frozen here.
-    pub fn new(cfg: &PearlConfig, vae_run: &Path, seed: u64, dev: &candle_core::Device) -> anyhow::Result<Self> {
-        let store = ParamStore::new(seed, |n| n.starts_with("world_model.") && !n.starts_with(VAE_PREFIX));
+    pub fn new(
+        cfg: &PearlConfig,
+        vae_run: &Path,
+        seed: u64,
+        dev: &candle_core::Device,
+    ) -> anyhow::Result<Self> {
+        let store = ParamStore::new(seed, |n| {
+            n.starts_with("world_model.") && !n.starts_with(VAE_PREFIX)
+        });
         store.load_safetensors(&stage_file(vae_run, VAE_FILE)?, "", dev)?;
-        let uwm = Uwm::small(&cfg.world_model, store.vb(DType::F32, dev).pp("world_model"))?;
+        let uwm = Uwm::small(
+            &cfg.world_model,
+            store.vb(DType::F32, dev).pp("world_model"),
+        )?;
         store.require_loaded(|n| n.starts_with(VAE_PREFIX), "the VAE checkpoint")?;
-        Ok(Self { store, uwm, cfg: cfg.clone() })
+        Ok(Self {
+            store,
+            uwm,
+            cfg: cfg.clone(),
+        })
     }
 
     pub fn world_model(&self) -> &Uwm<SmallVae> {
@@ -52,7 +70,9 @@ impl WorldModelStage {
         let cond = self.uwm.encode_condition(&b.teacher, train)?;
         let target = self.uwm.encode_frames(&b.future)?.detach();
         let (t_obs, obs_noise, action_noise) = self.uwm.draw_video_noise(cond.dim(0)?, rng)?;
-        Ok(self.uwm.loss_video_only(&cond, &target, &t_obs, &obs_noise, &action_noise, train)?)
+        Ok(self
+            .uwm
+            .loss_video_only(&cond, &target, &t_obs, &obs_noise, &action_noise, train)?)
     }
 }
 
@@ -66,7 +86,12 @@ impl Stage for WorldModelStage {
     fn weights_file(&self) -> &'static str {
         WORLD_MODEL_FILE
     }
-    fn loss(&self, b: &BatchTensors, _step: u64, rng: &mut Rng) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
+    fn loss(
+        &self,
+        b: &BatchTensors,
+        _step: u64,
+        rng: &mut Rng,
+    ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
         Ok((self.video_loss(b, rng, true)?, vec![]))
     }
     fn val_loss(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64> {
@@ -83,11 +108,21 @@ impl Stage for WorldModelStage {
 
 /// Write `RUN_DIR/imagination.png`: per held-out sample, the real future frames (2 views x 2
 /// frames) next to the frames the world model imagines from the same observation window.
-pub fn imagination_sheet(stage: &WorldModelStage, data: &super::data::DataSetup, args: &super::StageArgs) -> anyhow::Result<PathBuf> {
+pub fn imagination_sheet(
+    stage: &WorldModelStage,
+    data: &super::data::DataSetup,
+    args: &super::StageArgs,
+) -> anyhow::Result<PathBuf> {
     let mut batches = data.val_batches(args, 4)?;
     if batches.is_empty() {
         let b = data.builder(pearl_data::ImageMode::Eval)?;
-        let rows: Vec<usize> = data.train_rows.iter().step_by((data.train_rows.len() / 4).max(1)).take(4).copied().collect();
+        let rows: Vec<usize> = data
+            .train_rows
+            .iter()
+            .step_by((data.train_rows.len() / 4).max(1))
+            .take(4)
+            .copied()
+            .collect();
         batches.push(pearl_data::loader::build_batch(&b, 0, &rows, args.seed)?);
     }
     let b = batches[0].to_tensors(&args.device)?;
