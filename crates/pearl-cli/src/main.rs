@@ -29,6 +29,8 @@ enum Command {
     Train(cmd::train::TrainArgs),
     /// Serve a policy (openpi websocket at `/`, OFT `POST /act`, `GET /healthz`).
     Serve(cmd::serve::ServeArgs),
+    /// Policy-query latency table (paper Table 8 shape).
+    Bench(cmd::bench::BenchArgs),
     /// PNG training curves of a run directory.
     Plot(cmd::plot::PlotArgs),
     /// Datasets: statistics and contact sheets.
@@ -45,6 +47,7 @@ fn main() {
         Command::TrainWm(a) => cmd::train::run_wm(a),
         Command::Train(a) => cmd::train::run_sft(a),
         Command::Plot(a) => cmd::plot::run(a),
+        Command::Bench(a) => cmd::bench::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::Data(c) => cmd::data::run(c),
     };

@@ -1,4 +1,5 @@
 pub mod act;
+pub mod bench;
 pub mod data;
 pub mod info;
 pub mod plot;
