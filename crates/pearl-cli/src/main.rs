@@ -29,6 +29,8 @@ enum Command {
     Train(cmd::train::TrainArgs),
     /// Serve a policy (openpi websocket at `/`, OFT `POST /act`, `GET /healthz`).
     Serve(cmd::serve::ServeArgs),
+    /// Evaluate a policy in Meta-World or LIBERO (server + simulator driver).
+    Eval(cmd::eval::EvalArgs),
     /// Policy-query latency table (paper Table 8 shape).
     Bench(cmd::bench::BenchArgs),
     /// PNG training curves of a run directory.
@@ -48,6 +50,7 @@ fn main() {
         Command::Train(a) => cmd::train::run_sft(a),
         Command::Plot(a) => cmd::plot::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Eval(a) => cmd::eval::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::Data(c) => cmd::data::run(c),
     };
