@@ -22,38 +22,50 @@ from .common import (
     success_summary,
     write_json,
 )
-from .metaworld_env import DEFAULT_CAMERA, MAX_EPISODE_STEPS, MetaWorldSim, instruction_for
+from .metaworld_env import DEFAULT_CAMERA, MAX_EPISODE_STEPS, MetaWorldSim, instruction_for, proprio_from_obs
 
 
-def metaworld_request(frame, prompt: str, reset: bool) -> dict[str, Any]:
+def metaworld_request(frame, prompt: str, reset: bool, history: list[np.ndarray] | None = None) -> dict[str, Any]:
     req: dict[str, Any] = {
         "observation/image": frame.image,
         "observation/wrist_image": frame.wrist_image,
         "observation/state": frame.state.astype(np.float32),
         "prompt": prompt,
     }
+    if history is not None:
+        # The policy was trained on the states of consecutive env steps; a chunked client only
+        # queries every few steps, so it sends the per-step history itself (oldest first).
+        req["observation/state_history"] = np.stack(history).astype(np.float32)
     if reset:
         req["reset"] = True
     return req
 
 
 def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, replan_steps: int, max_steps: int,
-                       record_video: bool = False) -> dict[str, Any]:
+                       record_video: bool = False, history_len: int = 0) -> dict[str, Any]:
     sim.reset(episode)
     success, steps, queries, infer_ms = False, 0, 0, []
     frames: list[np.ndarray] = []
+    states: list[np.ndarray] = []
     while steps < max_steps and not success:
         frame = sim.observe()
         if record_video and not frames:
             frames.append(np.concatenate([frame.image, frame.wrist_image], axis=1))
+        states.append(frame.state.astype(np.float32))
+        history = None
+        if history_len > 0:
+            window = states[-history_len:]
+            history = [window[0]] * (history_len - len(window)) + window  # repeat the first state, as in training
         t = time.perf_counter()
-        chunk = infer(policy, metaworld_request(frame, prompt, reset=(queries == 0)), 4)
+        chunk = infer(policy, metaworld_request(frame, prompt, reset=(queries == 0), history=history), 4)
         infer_ms.append((time.perf_counter() - t) * 1000.0)
         queries += 1
         n = len(chunk) if replan_steps <= 0 else min(replan_steps, len(chunk))
-        for a in chunk[:n]:
-            _, ok, truncated = sim.step(a)
+        for i, a in enumerate(chunk[:n]):
+            raw, ok, truncated = sim.step(a)
             steps += 1
+            if i < n - 1:
+                states.append(proprio_from_obs(raw))
             if record_video:
                 f = sim.observe()
                 frames.append(np.concatenate([f.image, f.wrist_image], axis=1))
@@ -93,7 +105,8 @@ def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, i
             try:
                 for e in range(episodes):
                     r = run_policy_episode(sim, policy, prompts[task], e, replan_steps, max_steps,
-                                           record_video=video_dir is not None)
+                                           record_video=video_dir is not None,
+                                           history_len=int(metadata.get("history", 0) or 0))
                     frames = r.pop("frames")
                     if video_dir is not None:
                         p = save_video(frames, Path(video_dir) / f"{task}_ep{e:03d}_{'ok' if r['success'] else 'fail'}",
