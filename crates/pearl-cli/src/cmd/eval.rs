@@ -86,30 +86,30 @@ fn bar_chart(
         .margin(16)
         .x_label_area_size(60)
         .y_label_area_size(50)
-        .build_cartesian_2d((0..rows.len()).into_segmented(), 0f64..1.05)?;
+        .build_cartesian_2d(-0.5f64..(rows.len() as f64 - 0.5), 0f64..1.05)?;
     chart
         .configure_mesh()
-        .x_label_formatter(&|x| match x {
-            SegmentValue::CenterOf(i) => rows.get(*i).map(|r| r.0.clone()).unwrap_or_default(),
-            _ => String::new(),
+        .x_labels(rows.len().max(1))
+        .x_label_formatter(&|x| {
+            let i = x.round();
+            if (x - i).abs() < 1e-6 && i >= 0.0 {
+                rows.get(i as usize)
+                    .map(|r| r.0.clone())
+                    .unwrap_or_default()
+            } else {
+                String::new()
+            }
         })
+        .disable_x_mesh()
         .y_desc("success rate (95% Wilson interval)")
         .draw()?;
     chart.draw_series(rows.iter().enumerate().map(|(i, r)| {
-        Rectangle::new(
-            [
-                (SegmentValue::Exact(i), 0.0),
-                (SegmentValue::Exact(i + 1), r.3),
-            ],
-            BLUE.mix(0.6).filled(),
-        )
+        let x = i as f64;
+        Rectangle::new([(x - 0.35, 0.0), (x + 0.35, r.3)], BLUE.mix(0.6).filled())
     }))?;
     chart.draw_series(rows.iter().enumerate().map(|(i, r)| {
         PathElement::new(
-            vec![
-                (SegmentValue::CenterOf(i), r.4),
-                (SegmentValue::CenterOf(i), r.5),
-            ],
+            vec![(i as f64, r.4), (i as f64, r.5)],
             BLACK.stroke_width(2),
         )
     }))?;
