@@ -1,0 +1,50 @@
+"""Interleaved A B A B: `pearl bench` (candle) vs the PyTorch eager stand-in with the same shapes.
+
+Usage: .venv-bench/bin/python benches/torch_policy/run.py [--rounds 3] [--iters 10]
+Prints a Markdown table of median latencies (median over rounds) and the candle/PyTorch ratio.
+"""
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[2]
+PEARL = os.environ.get("PEARL", str(ROOT / "target/release/pearl"))
+SETTINGS = [(0, 1), (4, 1), (0, 8), (4, 8)]
+
+
+def pearl_median(k, b, iters):
+    out = subprocess.run([PEARL, "bench", "--k", str(k), "--horizon", "8", "--batch", str(b), "--iters", str(iters)],
+                         check=True, capture_output=True, text=True, env={**os.environ, "RAYON_NUM_THREADS": "1"}).stdout
+    row = [l for l in out.splitlines() if l.startswith(f"| {k} | 8 | {b} |")][0]
+    return float(row.split("|")[4])
+
+
+def torch_median(k, b, iters):
+    out = subprocess.run([sys.executable, str(Path(__file__).parent / "torch_policy.py"), "--k", str(k), "--batch", str(b),
+                          "--iters", str(iters), "--threads", "1"], check=True, capture_output=True, text=True).stdout
+    return json.loads(out.strip().splitlines()[-1])["median_ms"]
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--rounds", type=int, default=3)
+    ap.add_argument("--iters", type=int, default=10)
+    a = ap.parse_args()
+    res = {s: ([], []) for s in SETTINGS}
+    for _ in range(a.rounds):
+        for k, b in SETTINGS:
+            res[(k, b)][0].append(pearl_median(k, b, a.iters))
+            res[(k, b)][1].append(torch_median(k, b, a.iters))
+    print("| K | batch | candle (ms) | PyTorch eager (ms) | ratio |\n|---|---|---|---|---|")
+    for (k, b), (c, t) in res.items():
+        mc, mt = statistics.median(c), statistics.median(t)
+        print(f"| {k} | {b} | {mc:.1f} | {mt:.1f} | {mc / mt:.2f} |")
+    print(f"\n1 thread each, {a.rounds} interleaved rounds, {a.iters} timed queries per run, H = 8, small preset shapes.")
+
+
+if __name__ == "__main__":
+    main()
