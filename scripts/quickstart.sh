@@ -23,11 +23,7 @@ fi
   --val-every 50 --ckpt-every 100 --out "$OUT/wm" --vae "$OUT/vae"
 "$PEARL" train --preset small --dataset "$DATA" --steps $((1000 * S)) --batch-size 8 --lr 5e-4 --warmup 50 --mse-warmup 100 \
   --val-every 100 --ckpt-every 200 --out "$OUT/sft" --world-model "$OUT/wm"
-PORT=${PORT:-18800}
-"$PEARL" serve --checkpoint "$OUT/sft" --port "$PORT" > "$OUT/serve.log" 2>&1 &
-SERVER=$!
-trap 'kill $SERVER 2>/dev/null || true' EXIT
-for _ in $(seq 60); do curl -sf "http://127.0.0.1:$PORT/healthz" >/dev/null && break; sleep 1; done
-.venv/bin/pearl-sim eval-metaworld --host 127.0.0.1 --port "$PORT" --tasks "$TASKS" --episodes ${EPISODES:-5} \
-  --seed 1000 --image-size 64 --out "$OUT/eval_metaworld.json"
-echo "results: $OUT/eval_metaworld.json; curves: $OUT/*/plots/"
+"$PEARL" plot "$OUT/sft" > /dev/null
+"$PEARL" eval --checkpoint "$OUT/sft" --sim metaworld --tasks "$TASKS" --episodes "${EPISODES:-5}" \
+  --sim-seed 1000 --out "$OUT/eval" --port 0
+echo "results: $OUT/eval/eval_metaworld.{json,png}; curves: $OUT/{vae,wm,sft}/plots/"

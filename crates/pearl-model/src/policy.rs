@@ -199,11 +199,8 @@ impl PearlPolicy {
         Ok(self.world_model.encode_condition(window, false)?.detach())
     }
 
+    /// The device the policy's weights live on.
     pub fn device(&self) -> Device {
-        self.action_head_device()
-    }
-
-    fn action_head_device(&self) -> Device {
         self.refine.composer.beta().device().clone()
     }
 }
