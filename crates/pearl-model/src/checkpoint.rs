@@ -7,10 +7,10 @@
 //!
 //! Loading refuses a config that does not match and names any missing tensor.
 
-use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Device};
+use pearl_nn::io::{save_tensors_atomic, write_bytes_atomic};
 use pearl_nn::store::ParamStore;
 use serde::{Deserialize, Serialize};
 
@@ -52,30 +52,6 @@ impl Manifest {
     }
 }
 
-/// Write `bytes` to `path` atomically (temporary file in the same directory, then rename).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> anyhow::Result<()> {
-    let dir = path.parent().unwrap_or(Path::new("."));
-    std::fs::create_dir_all(dir)?;
-    let tmp = dir.join(format!(
-        ".{}.tmp",
-        path.file_name().and_then(|n| n.to_str()).unwrap_or("file")
-    ));
-    std::fs::write(&tmp, bytes)
-        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path)
-        .map_err(|e| anyhow::anyhow!("cannot move {} into place: {e}", path.display()))?;
-    Ok(())
-}
-
-/// Save tensors as safetensors, atomically.
-pub fn save_tensors(path: &Path, tensors: &HashMap<String, Tensor>) -> anyhow::Result<()> {
-    let tmp = path.with_extension("safetensors.tmp");
-    candle_core::safetensors::save(tensors, &tmp)
-        .map_err(|e| anyhow::anyhow!("cannot write {}: {e}", tmp.display()))?;
-    std::fs::rename(&tmp, path)?;
-    Ok(())
-}
-
 /// Save the trainable weights, config and manifest of `store` into `dir`.
 pub fn save(
     dir: &Path,
@@ -84,9 +60,9 @@ pub fn save(
     manifest: &Manifest,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir)?;
-    save_tensors(&dir.join(WEIGHTS_FILE), &store.trainable_tensors())?;
-    write_atomic(&dir.join(CONFIG_FILE), cfg.to_json()?.as_bytes())?;
-    write_atomic(
+    save_tensors_atomic(&dir.join(WEIGHTS_FILE), &store.trainable_tensors())?;
+    write_bytes_atomic(&dir.join(CONFIG_FILE), cfg.to_json()?.as_bytes())?;
+    write_bytes_atomic(
         &dir.join(MANIFEST_FILE),
         serde_json::to_string_pretty(manifest)?.as_bytes(),
     )?;

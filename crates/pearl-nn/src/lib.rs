@@ -8,6 +8,7 @@ pub mod adaln;
 pub mod attention;
 pub mod embed;
 pub mod gradcheck;
+pub mod io;
 pub mod linear;
 pub mod mlp;
 pub mod norm;
