@@ -27,6 +27,8 @@ enum Command {
     TrainWm(cmd::train::TrainWmArgs),
     /// Supervised PearlVLA training (paper Sec. 3.4).
     Train(cmd::train::TrainArgs),
+    /// Train the learned reward scorer (CRG-PRL's CPU default) on a dataset.
+    TrainReward(cmd::train_reward::TrainRewardArgs),
     /// Serve a policy (openpi websocket at `/`, OFT `POST /act`, `GET /healthz`).
     Serve(cmd::serve::ServeArgs),
     /// Evaluate a policy in Meta-World or LIBERO (server + simulator driver).
@@ -52,6 +54,7 @@ fn main() {
         Command::Bench(a) => cmd::bench::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Serve(a) => cmd::serve::run(a),
+        Command::TrainReward(a) => cmd::train_reward::run(a),
         Command::Data(c) => cmd::data::run(c),
     };
     if let Err(e) = result {

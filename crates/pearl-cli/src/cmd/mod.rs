@@ -6,3 +6,4 @@ pub mod info;
 pub mod plot;
 pub mod serve;
 pub mod train;
+pub mod train_reward;
