@@ -699,6 +699,43 @@ pub fn default_action_mask(dim: usize) -> Vec<bool> {
     }
 }
 
+/// Read OFT's `dataset_statistics.json` (its first dataset entry) back into the
+/// `(proprio, action)` normalisers, action mask included (the inverse of
+/// [`oft_dataset_statistics`]). Errors name the file and the missing field.
+pub fn normalizers_from_oft_file(path: &std::path::Path) -> Result<(BoundsQ99, BoundsQ99)> {
+    let text = std::fs::read_to_string(path)
+        .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", path.display()))?;
+    let v: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| anyhow::anyhow!("{} is not JSON: {e}", path.display()))?;
+    let entry = v
+        .as_object()
+        .and_then(|m| m.values().next())
+        .ok_or_else(|| anyhow::anyhow!("{}: no dataset entry", path.display()))?;
+    let floats = |x: &serde_json::Value, k: &str| -> Result<Vec<f32>> {
+        x[k].as_array()
+            .ok_or_else(|| anyhow::anyhow!("{}: missing `{k}`", path.display()))?
+            .iter()
+            .map(|e| {
+                e.as_f64()
+                    .map(|f| f as f32)
+                    .ok_or_else(|| anyhow::anyhow!("{}: `{k}` is not numeric", path.display()))
+            })
+            .collect()
+    };
+    let (a, p) = (&entry["action"], &entry["proprio"]);
+    let (aq01, aq99) = (floats(a, "q01")?, floats(a, "q99")?);
+    let mask = match a["mask"].as_array() {
+        Some(m) => m.iter().map(|b| b.as_bool().unwrap_or(true)).collect(),
+        None => vec![true; aq01.len()],
+    };
+    let (pq01, pq99) = (floats(p, "q01")?, floats(p, "q99")?);
+    let pd = pq01.len();
+    Ok((
+        BoundsQ99::new(pq01, pq99, vec![true; pd])?,
+        BoundsQ99::new(aq01, aq99, mask)?,
+    ))
+}
+
 /// OFT's `dataset_statistics.json`:
 /// `{name: {action: {mean,std,max,min,q01,q99,mask}, proprio: {...}, num_transitions,
 /// num_trajectories}}`.

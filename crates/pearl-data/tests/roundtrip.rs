@@ -114,3 +114,48 @@ fn image_only_round_trip_is_exact_and_summary_is_stable() {
         "image stats on a 0-1 scale"
     );
 }
+
+/// OFT's `dataset_statistics.json` read back gives the normalisers it was written from.
+#[test]
+fn oft_statistics_file_reads_back_into_the_same_normalisers() -> anyhow::Result<()> {
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../tools/lerobot_fixture/data/tiny");
+    let ds = pearl_data::LeRobotDataset::open(&root)?;
+    let spec = pearl_data::SampleSpec::default();
+    let (p, a) = pearl_data::normalizers(&ds, &spec, None)?;
+    let v = pearl_data::oft_statistics_json(&ds, "tiny", &spec.action_key, &spec.state_key, None)?;
+    let dir = tempfile::tempdir()?;
+    let f = dir.path().join("dataset_statistics.json");
+    std::fs::write(&f, serde_json::to_string(&v)?)?;
+    let (p2, a2) = pearl_data::stats::normalizers_from_oft_file(&f)?;
+    // The file holds the f64 statistics; both sides round them to f32 (within one f32 ulp).
+    let close = |x: &[f32], y: &[f32]| {
+        x.len() == y.len()
+            && x.iter()
+                .zip(y)
+                .all(|(u, v)| (u - v).abs() <= 1e-6 * v.abs().max(1.0))
+    };
+    assert!(
+        close(&p2.q01, &p.q01) && close(&p2.q99, &p.q99),
+        "{p2:?} vs {p:?}"
+    );
+    assert!(
+        close(&a2.q01, &a.q01) && close(&a2.q99, &a.q99),
+        "{a2:?} vs {a:?}"
+    );
+    assert_eq!(a2.mask, a.mask);
+    assert_eq!(
+        a.mask,
+        vec![true, true, true, true, true, true, false],
+        "7-D actions: gripper unmasked"
+    );
+    std::fs::write(&f, "{\"x\": {\"action\": {}}}")?;
+    let err = pearl_data::stats::normalizers_from_oft_file(&f)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("q01") && err.contains("dataset_statistics.json"),
+        "{err}"
+    );
+    Ok(())
+}

@@ -1,6 +1,6 @@
 //! `pearl serve`: the policy behind openpi's websocket protocol and OFT's `POST /act`.
 
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Context;
@@ -69,41 +69,6 @@ pub struct PearlRunner {
     pub device: Device,
 }
 
-/// Read OFT's `dataset_statistics.json` (first dataset entry) into the two normalisers.
-pub fn normalizers_from_oft(path: &Path) -> anyhow::Result<(BoundsQ99, BoundsQ99)> {
-    let v: serde_json::Value = serde_json::from_str(
-        &std::fs::read_to_string(path)
-            .with_context(|| format!("cannot read {}", path.display()))?,
-    )
-    .with_context(|| format!("{} is not JSON", path.display()))?;
-    let entry = v
-        .as_object()
-        .and_then(|m| m.values().next())
-        .ok_or_else(|| anyhow::anyhow!("{}: no dataset entry", path.display()))?;
-    let vecf = |x: &serde_json::Value, k: &str| -> anyhow::Result<Vec<f32>> {
-        x[k].as_array()
-            .ok_or_else(|| anyhow::anyhow!("{}: missing `{k}`", path.display()))?
-            .iter()
-            .map(|e| {
-                e.as_f64()
-                    .map(|f| f as f32)
-                    .ok_or_else(|| anyhow::anyhow!("{}: `{k}` is not numeric", path.display()))
-            })
-            .collect()
-    };
-    let a = &entry["action"];
-    let p = &entry["proprio"];
-    let mask: Vec<bool> = match a["mask"].as_array() {
-        Some(m) => m.iter().map(|b| b.as_bool().unwrap_or(true)).collect(),
-        None => vec![true; vecf(a, "q01")?.len()],
-    };
-    let pd = vecf(p, "q01")?.len();
-    Ok((
-        BoundsQ99::new(vecf(p, "q01")?, vecf(p, "q99")?, vec![true; pd])?,
-        BoundsQ99::new(vecf(a, "q01")?, vecf(a, "q99")?, mask)?,
-    ))
-}
-
 fn camera_name(key: &str) -> String {
     key.rsplit(['.', '/']).next().unwrap_or(key).to_string()
 }
@@ -121,7 +86,7 @@ impl PearlRunner {
             let tok = PromptTokenizer::word_level(dir.join(TOKENIZER_FILE))
                 .or_else(|_| PromptTokenizer::openvla(dir.join(TOKENIZER_FILE)))
                 .with_context(|| format!("no usable tokenizer.json in {}", dir.display()))?;
-            let norms = normalizers_from_oft(&dir.join(STATS_FILE))?;
+            let norms = pearl_data::stats::normalizers_from_oft_file(&dir.join(STATS_FILE))?;
             (loaded.policy, loaded.cfg, tok, norms)
         } else if a.random_init {
             let mut cfg = PearlConfig::preset(&a.preset)?;

@@ -148,13 +148,12 @@ impl Stage for SftStage {
         rng: &mut Rng,
     ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
         let l = self.objective(b, step, rng, true)?;
-        let terms = l
+        let mut terms: Vec<(String, f64)> = l
             .scalars()?
             .into_iter()
             .filter(|(k, _)| *k != "total")
             .map(|(k, v)| (k.to_string(), v))
-            .collect::<Vec<_>>();
-        let mut terms = terms;
+            .collect();
         terms.push(("omega".into(), l.omega));
         Ok((l.total, terms))
     }
