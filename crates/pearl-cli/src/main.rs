@@ -29,6 +29,8 @@ enum Command {
     Train(cmd::train::TrainArgs),
     /// Train the learned reward scorer (CRG-PRL's CPU default) on a dataset.
     TrainReward(cmd::train_reward::TrainRewardArgs),
+    /// CRG-PRL reinforcement of a supervised checkpoint's refinement (paper Sec. 3.5).
+    Rl(cmd::rl::RlArgs),
     /// Serve a policy (openpi websocket at `/`, OFT `POST /act`, `GET /healthz`).
     Serve(cmd::serve::ServeArgs),
     /// Evaluate a policy in Meta-World or LIBERO (server + simulator driver).
@@ -55,6 +57,7 @@ fn main() {
         Command::Eval(a) => cmd::eval::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::TrainReward(a) => cmd::train_reward::run(a),
+        Command::Rl(a) => cmd::rl::run(a),
         Command::Data(c) => cmd::data::run(c),
     };
     if let Err(e) = result {

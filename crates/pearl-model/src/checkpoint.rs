@@ -9,7 +9,9 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Device};
+use std::collections::HashMap;
+
+use candle_core::{DType, Device, Tensor};
 use pearl_nn::io::{save_tensors_atomic, write_bytes_atomic};
 use pearl_nn::store::ParamStore;
 use serde::{Deserialize, Serialize};
@@ -59,8 +61,37 @@ pub fn save(
     store: &ParamStore,
     manifest: &Manifest,
 ) -> anyhow::Result<()> {
+    save_weights(dir, cfg, &store.trainable_tensors(), manifest)
+}
+
+/// The policy's own weights in `store` (every name [`trainable_sft`] selects, whether the store
+/// holds it as a trainable `Var` or a frozen tensor): what `model.safetensors` must contain.
+/// CRG-PRL trains only RefineNet and FutureEncoder but writes all of them, so its checkpoint
+/// loads like a supervised one.
+pub fn policy_weights(store: &ParamStore) -> HashMap<String, Tensor> {
+    let mut all = store.trainable_tensors();
+    all.extend(store.frozen().into_iter().filter(|(n, _)| trainable_sft(n)));
+    all
+}
+
+/// A checkpoint directory given either itself or a run directory holding `checkpoint/`.
+pub fn resolve_dir(path: &Path) -> PathBuf {
+    if path.join(CONFIG_FILE).exists() {
+        path.to_path_buf()
+    } else {
+        path.join("checkpoint")
+    }
+}
+
+/// Save `weights` (the `model.safetensors` content), config and manifest into `dir`.
+pub fn save_weights(
+    dir: &Path,
+    cfg: &PearlConfig,
+    weights: &HashMap<String, Tensor>,
+    manifest: &Manifest,
+) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir)?;
-    save_tensors_atomic(&dir.join(WEIGHTS_FILE), &store.trainable_tensors())?;
+    save_tensors_atomic(&dir.join(WEIGHTS_FILE), weights)?;
     write_bytes_atomic(&dir.join(CONFIG_FILE), cfg.to_json()?.as_bytes())?;
     write_bytes_atomic(
         &dir.join(MANIFEST_FILE),

@@ -30,6 +30,11 @@ use serde::{Deserialize, Serialize};
 
 use crate::reward::{FrameRgb, FrameScores, RewardScorer};
 
+/// Weights of a trained scorer inside its run directory (`pearl train-reward`).
+pub const SCORER_FILE: &str = "scorer.safetensors";
+/// Its [`LearnedScorerConfig`] as JSON.
+pub const SCORER_CONFIG_FILE: &str = "scorer_config.json";
+
 /// Shape of the learned scorer.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(default)]
@@ -294,6 +299,28 @@ impl LearnedScorer {
 
     pub fn config(&self) -> &LearnedScorerConfig {
         &self.cfg
+    }
+
+    /// Load a frozen scorer from a `pearl train-reward` run directory.
+    pub fn load(run_dir: &std::path::Path, dev: &Device) -> anyhow::Result<Self> {
+        let cfg_path = run_dir.join(SCORER_CONFIG_FILE);
+        let text = std::fs::read_to_string(&cfg_path).map_err(|e| {
+            anyhow::anyhow!(
+                "cannot read {} (is {} a `pearl train-reward` run?): {e}",
+                cfg_path.display(),
+                run_dir.display()
+            )
+        })?;
+        let cfg: LearnedScorerConfig = serde_json::from_str(&text)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", cfg_path.display()))?;
+        let store = pearl_nn::store::ParamStore::all_frozen(0);
+        store.load_safetensors(&run_dir.join(SCORER_FILE), "", dev)?;
+        let scorer = Self::new(cfg, store.vb(DType::F32, dev).pp("scorer"))?;
+        store.require_loaded(
+            |n| n.starts_with("scorer."),
+            &run_dir.join(SCORER_FILE).display().to_string(),
+        )?;
+        Ok(scorer)
     }
 
     /// `frames` `(B, T, 3, S, S)`, `text` `(B, V)` -> (progress in [0, 1] `(B, T)`,

@@ -1,5 +1,6 @@
 //! Training metrics as JSON lines: `<run_dir>/metrics.jsonl`, one object per logged record,
-//! `{"step": <u64>, "<name>": <number>, ...}`. Non-finite values are written as `null` and read
+//! `{"step": <u64>, "<name>": <number>, "<list>": [<number>, ...], ...}` (lists hold one value
+//! per refinement round, e.g. CRG-PRL's `score`). Non-finite values are written as `null` and read
 //! back as NaN. Every line is written with one `write` and flushed, so a crash loses at most the
 //! line being written; the reader skips a torn last line.
 //!
@@ -24,6 +25,12 @@ pub const METRICS_FILE: &str = "metrics.jsonl";
 pub struct MetricRecord {
     pub step: u64,
     pub values: BTreeMap<String, f64>,
+    /// Named lists of numbers (JSON arrays).
+    pub lists: BTreeMap<String, Vec<f64>>,
+}
+
+fn number(v: f64) -> Value {
+    Number::from_f64(v).map_or(Value::Null, Value::Number)
 }
 
 impl MetricRecord {
@@ -31,7 +38,22 @@ impl MetricRecord {
         Self {
             step,
             values: BTreeMap::new(),
+            lists: BTreeMap::new(),
         }
+    }
+
+    /// Every value as a scalar series name: lists expand to `name[i]`.
+    pub fn series(&self) -> Vec<(String, f64)> {
+        let mut out: Vec<(String, f64)> =
+            self.values.iter().map(|(k, v)| (k.clone(), *v)).collect();
+        for (k, vs) in &self.lists {
+            out.extend(
+                vs.iter()
+                    .enumerate()
+                    .map(|(i, v)| (format!("{k}[{i}]"), *v)),
+            );
+        }
+        out
     }
 
     pub fn with(mut self, name: &str, value: f64) -> Self {
@@ -51,14 +73,23 @@ impl MetricRecord {
             if k == "step" {
                 bail!("metric name `step` is reserved");
             }
-            let n = Number::from_f64(*v).map_or(Value::Null, Value::Number);
-            m.insert(k.clone(), n);
+            m.insert(k.clone(), number(*v));
+        }
+        for (k, vs) in &self.lists {
+            if k == "step" || self.values.contains_key(k) {
+                bail!("metric list name `{k}` is reserved or also a scalar");
+            }
+            m.insert(
+                k.clone(),
+                Value::Array(vs.iter().map(|v| number(*v)).collect()),
+            );
         }
         Ok(serde_json::to_string(&Value::Object(m))?)
     }
 
-    /// Parse one JSON line. Numbers become values, `null` becomes NaN, other JSON types are
-    /// ignored (so foreign fields such as strings do not break reading).
+    /// Parse one JSON line. Numbers become values, `null` becomes NaN, arrays of numbers become
+    /// lists, other JSON types are ignored (so foreign fields such as strings do not break
+    /// reading).
     pub fn from_json_line(line: &str) -> Result<Self> {
         let v: Value = serde_json::from_str(line)?;
         let Value::Object(m) = v else {
@@ -69,6 +100,7 @@ impl MetricRecord {
             .and_then(Value::as_u64)
             .context("missing or invalid `step`")?;
         let mut values = BTreeMap::new();
+        let mut lists = BTreeMap::new();
         for (k, v) in m {
             if k == "step" {
                 continue;
@@ -80,10 +112,18 @@ impl MetricRecord {
                 Value::Null => {
                     values.insert(k, f64::NAN);
                 }
+                Value::Array(xs) => {
+                    let nums = xs.iter().map(|x| x.as_f64().unwrap_or(f64::NAN)).collect();
+                    lists.insert(k, nums);
+                }
                 _ => {}
             }
         }
-        Ok(Self { step, values })
+        Ok(Self {
+            step,
+            values,
+            lists,
+        })
     }
 }
 
@@ -219,6 +259,22 @@ mod tests {
             r#"{"loss":0.5,"lr":0.0001,"step":1}"#
         );
         assert!(w.log(3, &[("step", 1.0)]).is_err());
+        Ok(())
+    }
+
+    #[test]
+    fn lists_round_trip_and_expand_to_series() -> Result<()> {
+        let mut r = MetricRecord::new(4).with("loss", 1.0);
+        r.lists.insert("score".into(), vec![0.5, f64::NAN, 0.25]);
+        let line = r.to_json_line()?;
+        assert_eq!(line, r#"{"loss":1.0,"score":[0.5,null,0.25],"step":4}"#);
+        let back = MetricRecord::from_json_line(&line)?;
+        assert_eq!(back.lists["score"][0], 0.5);
+        assert!(back.lists["score"][1].is_nan());
+        let names: Vec<String> = back.series().into_iter().map(|(k, _)| k).collect();
+        assert_eq!(names, vec!["loss", "score[0]", "score[1]", "score[2]"]);
+        r.values.insert("score".into(), 0.0);
+        assert!(r.to_json_line().is_err(), "a name cannot be both");
         Ok(())
     }
 

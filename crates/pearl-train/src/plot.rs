@@ -1,6 +1,9 @@
 //! Training curves from `metrics.jsonl` as a PNG (plotters): one figure with a panel per family
 //! of metrics that is present: loss terms (`loss*`), learning rate (`lr*`), gradient norm
-//! (`grad_norm*`) and validation (`val*`). Loss panels use `log10` when every value is positive.
+//! (`grad_norm*`), validation (`val*`) and, for CRG-PRL runs, the per-round score and group std
+//! (`score[k]`, `group_std[k]`), the guardrails (`kl`, `edit`, `bc`), the PPO clip fraction and
+//! the normalised write-back diagnostic (`edit_rms[k]`). Loss panels use `log10` when every
+//! value is positive.
 //!
 //! Text needs a system font (plotters' `ttf` feature, e.g. Debian's `fonts-dejavu-core`). When no
 //! font can be loaded the curves are drawn without captions, tick labels or legends.
@@ -28,7 +31,20 @@ struct Panel {
     log10: bool,
 }
 
+const TITLES: [&str; 9] = [
+    "loss terms",
+    "learning rate",
+    "gradient norm",
+    "validation",
+    "CRG-PRL score per round",
+    "group reward std per round",
+    "guardrails (KL, edit, BC)",
+    "PPO clip fraction",
+    "RMS((u_k - u_k^SFT) / c_k) per round",
+];
+
 fn family(key: &str) -> Option<usize> {
+    let base = key.split('[').next().unwrap_or(key);
     if key.starts_with("val") {
         Some(3)
     } else if key.starts_with("loss") {
@@ -38,13 +54,19 @@ fn family(key: &str) -> Option<usize> {
     } else if key.starts_with("grad_norm") {
         Some(2)
     } else {
-        None
+        match base {
+            "score" => Some(4),
+            "group_std" => Some(5),
+            "kl" | "edit" | "bc" => Some(6),
+            "clip_frac" => Some(7),
+            "edit_rms" => Some(8),
+            _ => None,
+        }
     }
 }
 
 fn panels(records: &[MetricRecord]) -> Vec<Panel> {
-    let titles = ["loss terms", "learning rate", "gradient norm", "validation"];
-    let mut ps: Vec<Panel> = titles
+    let mut ps: Vec<Panel> = TITLES
         .iter()
         .map(|t| Panel {
             title: t,
@@ -53,14 +75,10 @@ fn panels(records: &[MetricRecord]) -> Vec<Panel> {
         })
         .collect();
     for r in records {
-        for (k, v) in &r.values {
-            if let Some(f) = family(k) {
+        for (k, v) in r.series() {
+            if let Some(f) = family(&k) {
                 if v.is_finite() {
-                    ps[f]
-                        .series
-                        .entry(k.clone())
-                        .or_default()
-                        .push((r.step as f64, *v));
+                    ps[f].series.entry(k).or_default().push((r.step as f64, v));
                 }
             }
         }

@@ -103,6 +103,7 @@ fn run_sft(a: &StageArgs) -> anyhow::Result<(Snap, Snap)> {
         schedule: LrSchedule::new(1e-3, 1, a.steps),
         grad_clip: 1.0,
         batch_size: 2,
+        groups: vec![],
     };
     runner::run(&stage, &data, a, o)?;
     let after = snap(pearl_train::stages::runner::Stage::store(&stage));
@@ -186,5 +187,192 @@ fn sft_resume_is_exact_and_only_trainable_weights_move() -> anyhow::Result<()> {
         "dims come from the dataset"
     );
     assert_eq!(loaded.manifest.step, 4);
+    Ok(())
+}
+
+/// Progress = mean brightness of each frame: a reward the branches can differ on.
+struct Brightness;
+
+impl pearl_rl::RewardScorer for Brightness {
+    fn score(
+        &self,
+        frames: &[Vec<pearl_rl::FrameRgb>],
+        _instructions: &[String],
+    ) -> anyhow::Result<Vec<pearl_rl::FrameScores>> {
+        Ok(frames
+            .iter()
+            .map(|seq| {
+                let p: Vec<f32> = seq
+                    .iter()
+                    .map(|f| {
+                        f.data.iter().map(|&x| x as f32).sum::<f32>()
+                            / (255.0 * f.data.len() as f32)
+                    })
+                    .collect();
+                pearl_rl::FrameScores {
+                    success: vec![0.0; p.len()],
+                    progress: p,
+                }
+            })
+            .collect())
+    }
+}
+
+fn rl_stage(
+    sft: &Path,
+    data: &pearl_train::stages::data::DataSetup,
+    a: &StageArgs,
+) -> anyhow::Result<pearl_train::stages::rl::RlStage> {
+    let rl = pearl_rl::RlConfig {
+        m: 3,
+        h_judge: 2,
+        batch: 2,
+        min_group_std: 0.0,
+        ..pearl_rl::RlConfig::paper()
+    };
+    let mut stage = pearl_train::stages::rl::RlStage::load(
+        sft,
+        rl,
+        Box::new(Brightness),
+        data.ds.tasks().to_vec(),
+        &Device::Cpu,
+    )?
+    .with_prompt_ids(data.bos_id, data.pad_id);
+    let batches: Vec<_> = data
+        .val_batches(a, 2)?
+        .iter()
+        .map(|b| b.to_tensors(&Device::Cpu))
+        .collect::<candle_core::Result<_>>()?;
+    let scale = stage.estimate_write_back_scale(&batches, 0)?;
+    stage.set_write_back_scale(scale)?;
+    Ok(stage)
+}
+
+fn rl_optimisation(stage: &pearl_train::stages::rl::RlStage, steps: u64) -> Optimisation {
+    // Large rates so that two steps visibly move the weights.
+    let mut rl = stage.rl_config().clone();
+    rl.lr_refine = 1e-3;
+    rl.lr_future = 5e-4;
+    Optimisation {
+        adamw: AdamWConfig {
+            lr: 1.0,
+            ..AdamWConfig::default()
+        },
+        schedule: LrSchedule::new(1.0, 0, steps).with_min_lr(1.0),
+        grad_clip: 1.0,
+        batch_size: 2,
+        groups: pearl_train::stages::rl::param_groups(&rl),
+    }
+}
+
+#[test]
+fn rl_updates_only_refinement_and_writes_a_loadable_policy_checkpoint() -> anyhow::Result<()> {
+    use pearl_train::stages::runner::Stage;
+    let tmp = tempfile::tempdir()?;
+    let data_dir = tmp.path().join("data");
+    write_dataset(&data_dir)?;
+    let sft = tmp.path().join("sft");
+    run_sft(&args(&data_dir, &sft, 2))?;
+
+    let out = tmp.path().join("rl");
+    let a = args(&data_dir, &out, 2);
+    let data = setup(&a, &a.out)?;
+    let stage = rl_stage(&checkpoint_dir(&sft), &data, &a)?;
+    let c = stage.write_back_scale().finish()?;
+    assert_eq!(c.len(), 2);
+    assert!(c.iter().all(|&x| x.is_finite() && x > 0.0), "{c:?}");
+    let frozen_before: Snap = stage
+        .store()
+        .frozen()
+        .into_iter()
+        .map(|(k, t)| (k, t.copy().unwrap()))
+        .collect();
+    assert!(frozen_before.keys().any(|k| k.starts_with("action_head.")));
+    assert!(stage
+        .store()
+        .vars()
+        .iter()
+        .all(|(n, _)| pearl_model::params::trainable_rl(n)));
+    runner::run(&stage, &data, &a, rl_optimisation(&stage, 2))?;
+    let frozen_after: Snap = stage.store().frozen().into_iter().collect();
+    assert_eq!(
+        max_diff(&frozen_before, &frozen_after)?,
+        0.0,
+        "frozen weights moved"
+    );
+
+    // Metrics: the required fields, per-round lists of length K, the measured call count equals
+    // App. B.2's formula K + K M + K M (H_judge - 1) = 2 + 6 + 6.
+    let m = pearl_train::metrics::read_metrics(&out.join("metrics.jsonl"))?;
+    assert_eq!(m.len(), 2);
+    for r in &m {
+        for key in ["loss", "kl", "edit", "bc", "clip_frac", "skipped_groups"] {
+            assert!(
+                r.get(key).is_some_and(f64::is_finite),
+                "{key} missing in step {}",
+                r.step
+            );
+        }
+        assert_eq!(r.get("wm_calls_per_sample"), Some(14.0));
+        assert_eq!(r.get("wm_calls_formula"), Some(14.0));
+        assert_eq!(r.get("skipped_groups"), Some(0.0));
+        for key in ["score", "group_std", "edit_rms"] {
+            assert_eq!(r.lists[key].len(), 2, "{key}");
+        }
+    }
+    // At step 1 the policy is the SFT policy: no edit relative to it, ratio 1 (no clipping).
+    assert_eq!(m[0].lists["edit_rms"], vec![0.0, 0.0]);
+    assert_eq!(m[0].get("clip_frac"), Some(0.0));
+    assert!(m[0].get("kl").unwrap() < 1e-6);
+
+    // The RL checkpoint is a full policy checkpoint: the SFT weights, with only RefineNet and
+    // FutureEncoder changed.
+    let (w_sft, w_rl) = (weights(&sft)?, weights(&out)?);
+    assert_eq!(
+        w_sft.keys().collect::<std::collections::BTreeSet<_>>(),
+        w_rl.keys().collect::<std::collections::BTreeSet<_>>()
+    );
+    let mut moved = false;
+    for (k, t) in &w_sft {
+        let d = (t - &w_rl[k])?.abs()?.max_all()?.to_scalar::<f32>()?;
+        if pearl_model::params::trainable_rl(k) {
+            moved |= d > 0.0;
+        } else {
+            assert_eq!(d, 0.0, "{k} changed in RL");
+        }
+    }
+    assert!(moved, "RefineNet / FutureEncoder did not move");
+    let loaded = pearl_model::checkpoint::load(
+        &checkpoint_dir(&out),
+        None,
+        |_| false,
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    assert_eq!(loaded.manifest.step, 2);
+    assert!(checkpoint_dir(&out).join("write_back_scale.json").exists());
+    Ok(())
+}
+
+#[test]
+fn rl_step_is_deterministic_given_the_seed() -> anyhow::Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let data_dir = tmp.path().join("data");
+    write_dataset(&data_dir)?;
+    let sft = tmp.path().join("sft");
+    run_sft(&args(&data_dir, &sft, 1))?;
+    let a = args(&data_dir, &tmp.path().join("rl"), 1);
+    let data = setup(&a, &a.out)?;
+    let stage = rl_stage(&checkpoint_dir(&sft), &data, &a)?;
+    let b = data.val_batches(&a, 2)?[0].to_tensors(&Device::Cpu)?;
+    let run = |seed: u64| -> anyhow::Result<Vec<f64>> {
+        let l = stage.step_loss(&b, &mut Rng::new(seed))?;
+        let mut v = vec![l.loss.to_scalar::<f32>()? as f64];
+        v.extend(l.lists.iter().flat_map(|(_, x)| x.clone()));
+        Ok(v)
+    };
+    let (x, y, z) = (run(3)?, run(3)?, run(4)?);
+    assert_eq!(x, y, "same seed, same rollout buffer and loss");
+    assert_ne!(x, z, "another seed draws other branches");
     Ok(())
 }

@@ -4,6 +4,7 @@ pub mod data;
 pub mod eval;
 pub mod info;
 pub mod plot;
+pub mod rl;
 pub mod serve;
 pub mod train;
 pub mod train_reward;

@@ -77,11 +77,7 @@ impl PearlRunner {
     pub fn load(a: &ServeArgs) -> anyhow::Result<Self> {
         let device = Device::Cpu;
         let (policy, cfg, tokenizer, norms) = if let Some(dir) = &a.checkpoint {
-            let dir = if dir.join(checkpoint::CONFIG_FILE).exists() {
-                dir.clone()
-            } else {
-                dir.join("checkpoint")
-            };
+            let dir = checkpoint::resolve_dir(dir);
             let loaded = checkpoint::load(&dir, None, |_| false, DType::F32, &device)?;
             let tok = PromptTokenizer::word_level(dir.join(TOKENIZER_FILE))
                 .or_else(|_| PromptTokenizer::openvla(dir.join(TOKENIZER_FILE)))

@@ -130,6 +130,7 @@ fn optimisation(a: &StageArgs, cfg: &pearl_model::PearlConfig) -> Optimisation {
         schedule: LrSchedule::new(lr, warmup.min(a.steps), a.steps),
         grad_clip: t.grad_clip,
         batch_size: a.batch_size.unwrap_or(t.batch_size),
+        groups: vec![],
     }
 }
 

@@ -17,8 +17,7 @@ use pearl_rl::reward::FrameRgb;
 use pearl_train::metrics::MetricsWriter;
 use pearl_train::progress::TrainProgress;
 
-pub const SCORER_FILE: &str = "scorer.safetensors";
-pub const SCORER_CONFIG_FILE: &str = "scorer_config.json";
+use pearl_rl::learned::{SCORER_CONFIG_FILE, SCORER_FILE};
 
 #[derive(Args)]
 pub struct TrainRewardArgs {

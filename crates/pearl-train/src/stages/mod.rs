@@ -3,6 +3,7 @@
 //! They share the data set-up, the optimisation loop, checkpoints and resume ([`runner`]).
 
 pub mod data;
+pub mod rl;
 pub mod runner;
 pub mod sft;
 pub mod vae;

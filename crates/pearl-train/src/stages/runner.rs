@@ -10,7 +10,7 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use candle_core::Tensor;
 use pearl_data::BatchTensors;
-use pearl_nn::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule};
+use pearl_nn::optim::{clip_grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 use serde::{Deserialize, Serialize};
@@ -24,6 +24,25 @@ pub const CHECKPOINT_DIR: &str = "checkpoint";
 const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 const TRAINER_STATE_FILE: &str = "trainer_state.json";
 
+/// What one step of a stage computes: the loss to minimise and what to log beside it.
+pub struct StepLoss {
+    pub loss: Tensor,
+    /// Named scalar terms (`metrics.jsonl` numbers).
+    pub terms: Vec<(String, f64)>,
+    /// Named lists, e.g. one value per refinement round (`metrics.jsonl` arrays).
+    pub lists: Vec<(String, Vec<f64>)>,
+}
+
+impl StepLoss {
+    pub fn new(loss: Tensor, terms: Vec<(String, f64)>) -> Self {
+        Self {
+            loss,
+            terms,
+            lists: vec![],
+        }
+    }
+}
+
 /// A training stage: its loss, validation loss and how it saves itself.
 pub trait Stage {
     fn name(&self) -> &'static str;
@@ -31,12 +50,7 @@ pub trait Stage {
     /// File (inside a checkpoint directory) holding the trainable weights.
     fn weights_file(&self) -> &'static str;
     /// Loss to minimise at optimizer step `step` (0-based) and named terms to log.
-    fn loss(
-        &self,
-        batch: &BatchTensors,
-        step: u64,
-        rng: &mut Rng,
-    ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)>;
+    fn loss(&self, batch: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss>;
     /// Validation loss (no gradient needed).
     fn val_loss(&self, batch: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64>;
     /// Write weights and artifacts into the fresh directory `dir`.
@@ -55,11 +69,61 @@ pub struct TrainerState {
     pub batch_size: usize,
 }
 
+/// A parameter group with its own peak learning rate: every trainable weight whose name starts
+/// with `prefix` (e.g. CRG-PRL's `refine_net.` at 1e-5 and `future_encoder.` at 5e-6).
+#[derive(Clone, Debug)]
+pub struct GroupSpec {
+    pub name: String,
+    pub prefix: String,
+    pub lr: f64,
+}
+
 pub struct Optimisation {
     pub adamw: AdamWConfig,
+    /// The schedule's peak is `adamw.lr`; with `groups`, its factor scales each group's rate.
     pub schedule: LrSchedule,
     pub grad_clip: f64,
     pub batch_size: usize,
+    /// Empty: one group at the schedule's rate.
+    pub groups: Vec<GroupSpec>,
+}
+
+impl Optimisation {
+    /// The optimizer over `vars`, split into `groups` when there are any (every trainable
+    /// weight must fall into exactly one group).
+    fn optimizer(&self, vars: Vec<(String, candle_core::Var)>) -> anyhow::Result<AdamW> {
+        if self.groups.is_empty() {
+            return Ok(AdamW::new(vars, self.adamw.clone())?);
+        }
+        let mut groups: Vec<ParamGroup> = self
+            .groups
+            .iter()
+            .map(|g| ParamGroup::new(g.name.clone(), vec![]).with_lr(g.lr))
+            .collect();
+        for (name, var) in vars {
+            let i = self
+                .groups
+                .iter()
+                .position(|g| name.starts_with(&g.prefix))
+                .ok_or_else(|| anyhow::anyhow!("trainable `{name}` is in no optimizer group"))?;
+            groups[i].params.push((name, var));
+        }
+        Ok(AdamW::with_groups(groups, self.adamw.clone())?)
+    }
+
+    /// Set the rates of optimizer step `step`; returns what to log.
+    fn apply_schedule(&self, opt: &mut AdamW, step: u64) -> Vec<(String, f64)> {
+        if self.groups.is_empty() {
+            let lr = self.schedule.lr(step);
+            opt.set_lr(lr);
+            return vec![("lr".into(), lr)];
+        }
+        opt.set_lr_scale(self.schedule.factor(step));
+        opt.group_lrs()
+            .into_iter()
+            .map(|(g, lr)| (format!("lr/{g}"), lr))
+            .collect()
+    }
 }
 
 /// Where a run keeps its latest checkpoint.
@@ -152,7 +216,7 @@ pub fn run(
         anyhow::bail!("stage `{}` has no trainable parameters", stage.name());
     }
     let var_list: Vec<candle_core::Var> = vars.iter().map(|(_, v)| v.clone()).collect();
-    let mut opt = AdamW::new(vars, o.adamw.clone())?;
+    let mut opt = o.optimizer(vars)?;
     let start = match &args.resume {
         Some(from) => {
             let s = resume(stage, &mut opt, from)?;
@@ -200,25 +264,22 @@ pub fn run(
             .ok_or_else(|| anyhow::anyhow!("data loader ended early at step {step}"))??
             .to_tensors(&args.device)?;
         let mut rng = step_rng(args.seed, step);
-        let (loss, terms) = stage.loss(&batch, step, &mut rng)?;
+        let StepLoss { loss, terms, lists } = stage.loss(&batch, step, &mut rng)?;
         let loss_v = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         if !loss_v.is_finite() {
             anyhow::bail!("loss became {loss_v} at step {step}; stopping (last checkpoint kept)");
         }
         let mut grads = loss.backward()?;
         let gnorm = clip_grad_norm(&mut grads, &var_list, o.grad_clip)?;
-        let lr = o.schedule.lr(step);
-        opt.set_lr(lr);
+        let lrs = o.apply_schedule(&mut opt, step);
         opt.step(&grads)?;
         bar.update(step + 1, loss_v, o.batch_size);
         let done = step + 1;
         state.step = done;
         if done % args.log_every == 0 || done == args.steps {
-            let mut row: Vec<(String, f64)> = vec![
-                ("loss".into(), loss_v),
-                ("lr".into(), lr),
-                ("grad_norm".into(), gnorm),
-            ];
+            let mut row: Vec<(String, f64)> = vec![("loss".into(), loss_v)];
+            row.extend(lrs);
+            row.push(("grad_norm".into(), gnorm));
             row.extend(terms);
             row.push(("samples_per_s".into(), bar.samples_per_sec()));
             row.push(("elapsed_s".into(), t0.elapsed().as_secs_f64()));
@@ -229,8 +290,10 @@ pub fn run(
                 }
                 row.push(("val_loss".into(), tot / val.len() as f64));
             }
-            let refs: Vec<(&str, f64)> = row.iter().map(|(k, v)| (k.as_str(), *v)).collect();
-            metrics.log(done, &refs)?;
+            let mut rec = crate::metrics::MetricRecord::new(done);
+            rec.values.extend(row);
+            rec.lists.extend(lists);
+            metrics.write(&rec)?;
         }
         if done % args.ckpt_every == 0 || done == args.steps {
             save_checkpoint(stage, &opt, &state, run_dir)?;

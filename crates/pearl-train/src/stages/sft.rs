@@ -4,7 +4,7 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::{DType, Tensor};
+use candle_core::DType;
 use pearl_data::BatchTensors;
 use pearl_model::checkpoint::{self, FrozenSources, Manifest, STATS_FILE, TOKENIZER_FILE};
 use pearl_model::params::trainable_sft;
@@ -12,7 +12,7 @@ use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 
-use super::runner::Stage;
+use super::runner::{Stage, StepLoss};
 use crate::losses::{sft_objective, LossWeights};
 
 pub struct SftStage {
@@ -141,12 +141,7 @@ impl Stage for SftStage {
     fn weights_file(&self) -> &'static str {
         checkpoint::WEIGHTS_FILE
     }
-    fn loss(
-        &self,
-        b: &BatchTensors,
-        step: u64,
-        rng: &mut Rng,
-    ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
+    fn loss(&self, b: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss> {
         let l = self.objective(b, step, rng, true)?;
         let mut terms: Vec<(String, f64)> = l
             .scalars()?
@@ -155,7 +150,7 @@ impl Stage for SftStage {
             .map(|(k, v)| (k.to_string(), v))
             .collect();
         terms.push(("omega".into(), l.omega));
-        Ok((l.total, terms))
+        Ok(StepLoss::new(l.total, terms))
     }
     fn val_loss(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64> {
         // Validation reports the action MSE on held-out episodes (the quantity that matters).

@@ -11,7 +11,7 @@ use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 use pearl_world_model::{CodecConfig, SmallVae};
 
-use super::runner::Stage;
+use super::runner::{Stage, StepLoss};
 
 pub const VAE_FILE: &str = "vae.safetensors";
 pub const VAE_PREFIX: &str = "world_model.obs_encoder.vae.";
@@ -63,14 +63,9 @@ impl Stage for VaeStage {
     fn weights_file(&self) -> &'static str {
         VAE_FILE
     }
-    fn loss(
-        &self,
-        b: &BatchTensors,
-        _step: u64,
-        rng: &mut Rng,
-    ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
+    fn loss(&self, b: &BatchTensors, _step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss> {
         let l = self.vae.loss(&Self::frames(b)?, rng)?;
-        Ok((
+        Ok(StepLoss::new(
             l.total,
             vec![("recon".into(), l.recon), ("kl".into(), l.kl)],
         ))

@@ -14,7 +14,7 @@ use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 use pearl_world_model::{LatentWorldModel, SmallVae, Uwm};
 
-use super::runner::{checkpoint_dir, Stage};
+use super::runner::{checkpoint_dir, Stage, StepLoss};
 use super::vae::{VAE_FILE, VAE_PREFIX};
 
 pub const WORLD_MODEL_FILE: &str = "world_model.safetensors";
@@ -86,13 +86,8 @@ impl Stage for WorldModelStage {
     fn weights_file(&self) -> &'static str {
         WORLD_MODEL_FILE
     }
-    fn loss(
-        &self,
-        b: &BatchTensors,
-        _step: u64,
-        rng: &mut Rng,
-    ) -> anyhow::Result<(Tensor, Vec<(String, f64)>)> {
-        Ok((self.video_loss(b, rng, true)?, vec![]))
+    fn loss(&self, b: &BatchTensors, _step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss> {
+        Ok(StepLoss::new(self.video_loss(b, rng, true)?, vec![]))
     }
     fn val_loss(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64> {
         Ok(self.video_loss(b, rng, false)?.to_scalar::<f32>()? as f64)
