@@ -183,3 +183,25 @@ pub fn run(x: RlArgs) -> anyhow::Result<()> {
     eprintln!("checkpoint: {}", runner::checkpoint_dir(&a.out).display());
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(spec: &str) -> String {
+        match scorer_from_spec(spec, &candle_core::Device::Cpu) {
+            Ok(_) => panic!("`{spec}` was accepted"),
+            Err(e) => format!("{e:#}"),
+        }
+    }
+
+    #[test]
+    fn bad_scorer_specs_are_explained() {
+        assert!(err("robometer").contains("learned:RUN_DIR"));
+        assert!(err("magic:foo").contains("learned:RUN_DIR"));
+        assert!(err("learned:/nonexistent/run").contains("scorer_config.json"));
+        assert!(err("robometer:ftp://x").contains("http://"));
+        // Nothing listens on port 9 of localhost: the health check fails with a clear message.
+        assert!(err("robometer:http://127.0.0.1:9").contains("not answering /health"));
+    }
+}

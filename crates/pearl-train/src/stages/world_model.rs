@@ -38,6 +38,25 @@ pub fn stage_file(run_dir: &Path, file: &str) -> anyhow::Result<PathBuf> {
     Ok(p)
 }
 
+/// The frozen small-preset world model of a finished `train-wm` run, with its config.
+pub fn load_world_model(
+    run_dir: &Path,
+    dev: &candle_core::Device,
+) -> anyhow::Result<(PearlConfig, Uwm<SmallVae>)> {
+    let cfg = pearl_model::checkpoint::read_config(&checkpoint_dir(run_dir))?;
+    let store = ParamStore::all_frozen(0);
+    store.load_safetensors(&stage_file(run_dir, WORLD_MODEL_FILE)?, "", dev)?;
+    let uwm = Uwm::small(
+        &cfg.world_model,
+        store.vb(DType::F32, dev).pp("world_model"),
+    )?;
+    store.require_loaded(
+        |n| n.starts_with("world_model."),
+        &run_dir.display().to_string(),
+    )?;
+    Ok((cfg, uwm))
+}
+
 impl WorldModelStage {
     /// `vae_run`: the `train-vae` run whose VAE stays frozen here.
     pub fn new(

@@ -7,13 +7,15 @@
 
 use std::cell::Cell;
 
-use candle_core::{DType, Result as CResult, Tensor};
+use candle_core::{Result as CResult, Tensor};
 use pearl_model::refine::rollout::RefinementLoop;
 use pearl_model::{PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
 use pearl_rl::reward::{process_rewards, reward_beta_index};
 use pearl_rl::{branch_actions, branch_latents, repeat_branches, FrameRgb, RewardScorer, RlConfig};
 use pearl_world_model::{LatentWorldModel, RolloutNoise};
+
+use crate::imagery::frames_rgb;
 
 /// A frozen world model that counts the rows it imagines (one row = one call for one sample),
 /// so a run reports the measured `wm_calls_per_sample` next to App. B.2's formula.
@@ -150,35 +152,16 @@ pub struct BranchRound {
     pub frames: Vec<Vec<FrameRgb>>,
 }
 
-/// World-model images `(N, V, F, 3, S, S)` in [0, 1] -> frame `(view, frame)` of each row.
-pub fn frames_rgb(images: &Tensor, view: usize, frame: usize) -> anyhow::Result<Vec<FrameRgb>> {
-    let d = images.dims();
-    if d.len() != 6 || view >= d[1] || frame >= d[2] || d[3] != 3 {
-        anyhow::bail!("frames_rgb: images {d:?}, view {view}, frame {frame}");
-    }
-    let (n, h, w) = (d[0], d[4], d[5]);
-    let px = images
-        .narrow(1, view, 1)?
-        .narrow(2, frame, 1)?
-        .reshape((n, 3, h, w))?
-        .permute((0, 2, 3, 1))?
-        .clamp(0f32, 1f32)?
-        .affine(255.0, 0.5)?
-        .to_dtype(DType::U8)?
-        .flatten_all()?
-        .to_vec1::<u8>()?;
-    px.chunks(h * w * 3)
-        .map(|c| FrameRgb::new(w, h, c.to_vec()))
-        .collect()
-}
-
-/// Settings a rollout needs besides the model.
+/// What a branch round needs besides the model and the base path.
 pub struct BranchSettings<'a> {
     pub rl: &'a RlConfig,
     /// `sigma_k` per round.
     pub sigma: &'a [f64],
     /// World-model view whose frames the scorer reads.
     pub view: usize,
+    pub scorer: &'a dyn RewardScorer,
+    /// Instruction of each sample of the batch.
+    pub instructions: &'a [String],
 }
 
 /// Paper App. B.2-B.3 for round `k`: `M` branches `a^(i) = mu + sigma_k eps^(i)` at
@@ -193,8 +176,6 @@ pub fn branch_round(
     base: &BasePath,
     noise: &RolloutNoise,
     k: usize,
-    instructions: &[String],
-    scorer: &dyn RewardScorer,
     s: &BranchSettings,
     rng: &mut Rng,
 ) -> anyhow::Result<BranchRound> {
@@ -203,6 +184,7 @@ pub fn branch_round(
     let m = s.rl.m;
     let st = &base.states[k];
     let b = st.z.dim(0)?;
+    let instructions = s.instructions;
     if instructions.len() != b {
         anyhow::bail!("{} instructions for a batch of {b}", instructions.len());
     }
@@ -230,7 +212,7 @@ pub fn branch_round(
         }
     }
     let instr: Vec<String> = (0..b * m).map(|r| instructions[r / m].clone()).collect();
-    let scores = scorer.score(&frames, &instr)?;
+    let scores = s.scorer.score(&frames, &instr)?;
     let rewards = process_rewards(&scores, s.rl.h_judge, s.rl.lambda_succ)?;
     Ok(BranchRound {
         actions: a,

@@ -233,21 +233,11 @@ impl RlStage {
             rl,
             sigma: &self.sigma,
             view: 0,
+            scorer: self.scorer.as_ref(),
+            instructions: &instructions,
         };
         let branches = (0..k_rounds)
-            .map(|k| {
-                branch_round(
-                    &self.policy,
-                    &wm,
-                    &base,
-                    &noise,
-                    k,
-                    &instructions,
-                    self.scorer.as_ref(),
-                    &settings,
-                    rng,
-                )
-            })
+            .map(|k| branch_round(&self.policy, &wm, &base, &noise, k, &settings, rng))
             .collect::<anyhow::Result<Vec<_>>>()?;
         let mu_sft = means_at(&self.reference, &base)?;
 
