@@ -98,6 +98,18 @@ struct ParamState {
     /// Optimizer steps this parameter has taken (PyTorch keeps a per-parameter `step`).
     step: u64,
     moments: Moments,
+    /// f32 master copy of a bf16 / f16 parameter (mixed precision): updates accumulate here
+    /// and the parameter holds its rounded value, so steps below the parameter's precision are
+    /// not lost. `None` for f32 / f64 parameters.
+    master: Option<Tensor>,
+}
+
+/// The f32 master copy a low-precision parameter needs (see [`ParamState::master`]).
+fn master_of(var: &Var) -> Result<Option<Tensor>> {
+    Ok(match var.dtype() {
+        DType::BF16 | DType::F16 => Some(var.as_tensor().to_dtype(DType::F32)?.copy()?),
+        _ => None,
+    })
 }
 
 #[derive(Debug)]
@@ -267,11 +279,13 @@ impl AdamW {
                     candle_core::bail!("parameter `{name}` has non-float dtype {:?}", var.dtype());
                 }
                 let moments = Self::zero_moments(&var)?;
+                let master = master_of(&var)?;
                 params.push(ParamState {
                     name,
                     var,
                     step: 0,
                     moments,
+                    master,
                 });
             }
             gs.push(GroupState {
@@ -439,9 +453,16 @@ impl AdamW {
         let next_m = ((&*m * cfg.beta1)? + (&g * (1.0 - cfg.beta1))?)?;
         let next_v = ((&*v * cfg.beta2)? + (g.sqr()? * (1.0 - cfg.beta2))?)?;
         let denom = ((next_v.sqrt()? / bc2.sqrt())? + cfg.eps)?;
-        let theta = (p.var.as_tensor().to_dtype(DType::F32)? * (1.0 - lr * wd))?;
+        let current = match &p.master {
+            Some(w) => w.clone(),
+            None => p.var.as_tensor().to_dtype(DType::F32)?,
+        };
+        let theta = (current * (1.0 - lr * wd))?;
         let theta = (theta - ((&next_m / denom)? * (lr / bc1))?)?;
         p.var.set(&theta.to_dtype(p.var.dtype())?)?;
+        if p.master.is_some() {
+            p.master = Some(theta);
+        }
         *m = next_m;
         *v = next_v;
         Ok(())
@@ -491,6 +512,12 @@ impl AdamW {
                 format!("{STATE_PREFIX}{}.step", p.name),
                 Tensor::from_slice(&[p.step as f64], 1, &Device::Cpu)?,
             );
+            if let Some(w) = &p.master {
+                out.insert(
+                    format!("{STATE_PREFIX}{}.master", p.name),
+                    w.to_device(&Device::Cpu)?,
+                );
+            }
         }
         out.insert(
             STATE_STEP_KEY.to_string(),
@@ -541,11 +568,25 @@ impl AdamW {
             let step = scalar(&format!("{STATE_PREFIX}{}.step", p.name))?;
             let v = pair.pop().expect("two moments pushed");
             let m = pair.pop().expect("two moments pushed");
-            staged.push((m, v, step));
+            // A low-precision parameter resumes from its master copy when the state has one
+            // (older states without it fall back to the parameter's own value).
+            let master = match (
+                &p.master,
+                state.get(&format!("{STATE_PREFIX}{}.master", p.name)),
+            ) {
+                (Some(_), Some(w)) if w.shape() == p.var.shape() => Some(w.to_dtype(DType::F32)?),
+                (Some(_), _) => master_of(&p.var)?,
+                (None, _) => None,
+            };
+            staged.push((m, v, step, master));
         }
         let params = self.groups.iter_mut().flat_map(|g| g.params.iter_mut());
-        for (p, (m, v, step)) in params.zip(staged) {
+        for (p, (m, v, step, master)) in params.zip(staged) {
             p.step = step;
+            p.master = match master {
+                Some(w) => Some(w.to_device(p.var.device())?),
+                None => None,
+            };
             p.moments = Moments::Device {
                 m: m.to_device(p.var.device())?,
                 v: v.to_device(p.var.device())?,
@@ -759,6 +800,40 @@ mod tests {
             }
             assert_eq!(opt.step_count(), 3);
         }
+        Ok(())
+    }
+
+    #[test]
+    fn bf16_parameters_keep_an_f32_master_copy() -> Result<()> {
+        // Weight 1.0 with steps of ~1e-4: below bf16's resolution at 1.0 (2^-7 = 0.0078), so a
+        // bf16 weight updated in place would never move; the master copy accumulates them.
+        let dev = Device::Cpu;
+        let cfg = AdamWConfig {
+            lr: 1e-4,
+            weight_decay: 0.0,
+            ..Default::default()
+        };
+        let p32 = Var::from_slice(&[1.0f32; 4], 4, &dev)?;
+        let p16 = Var::from_tensor(&Tensor::ones(4, DType::BF16, &dev)?)?;
+        let mut o32 = AdamW::new(vec![("p".into(), p32.clone())], cfg.clone())?;
+        let mut o16 = AdamW::new(vec![("p".into(), p16.clone())], cfg.clone())?;
+        let g32 = Tensor::ones(4, DType::F32, &dev)?;
+        let g16 = g32.to_dtype(DType::BF16)?;
+        for _ in 0..200 {
+            o32.step(&grads_for(&[(&p32, &g32)])?)?;
+            o16.step(&grads_for(&[(&p16, &g16)])?)?;
+        }
+        let want = vec_of(&p32)[0]; // ~0.98
+        assert!((want - 0.98).abs() < 1e-3, "{want}");
+        let got = p16.as_tensor().to_dtype(DType::F32)?.to_vec1::<f32>()?[0];
+        assert!((got - want).abs() < 0.004, "bf16 {got} vs f32 {want}");
+        // The master copy is part of the resumable state and is restored.
+        let st = o16.state()?;
+        let master = st["state.p.master"].to_vec1::<f32>()?;
+        assert!((master[0] - want).abs() < 1e-5, "{master:?}");
+        let mut o2 = AdamW::new(vec![("p".into(), p16.clone())], cfg)?;
+        o2.load_state(&st)?;
+        assert_eq!(o2.state()?["state.p.master"].to_vec1::<f32>()?, master);
         Ok(())
     }
 

@@ -76,6 +76,10 @@ fn args(data: &Path, out: &Path, steps: u64) -> StageArgs {
 /// Runs SFT and returns (frozen tensors before, frozen tensors after, trainable before).
 type Snap = HashMap<String, Tensor>;
 fn run_sft(a: &StageArgs) -> anyhow::Result<(Snap, Snap)> {
+    run_sft_in(a, DType::F32)
+}
+
+fn run_sft_in(a: &StageArgs, dtype: DType) -> anyhow::Result<(Snap, Snap)> {
     let data = setup(a, &a.out)?;
     let mut cfg = data.cfg.clone();
     cfg.refine.k = 2;
@@ -86,6 +90,7 @@ fn run_sft(a: &StageArgs) -> anyhow::Result<(Snap, Snap)> {
         &a.out,
         data.bos_id,
         data.pad_id,
+        dtype,
         &a.device,
     )?;
     let snap = |s: &pearl_nn::store::ParamStore| -> Snap {
@@ -375,4 +380,37 @@ fn rl_step_is_deterministic_given_the_seed() -> anyhow::Result<()> {
     assert_eq!(x, y, "same seed, same rollout buffer and loss");
     assert_ne!(x, z, "another seed draws other branches");
     Ok(())
+}
+
+#[test]
+fn bf16_sft_trains_and_its_checkpoint_loads_in_f32() -> anyhow::Result<()> {
+    let tmp = tempfile::tempdir()?;
+    let data = tmp.path().join("data");
+    write_dataset(&data)?;
+    let out = tmp.path().join("bf16");
+    let (before, after) = run_sft_in(&args(&data, &out, 2), DType::BF16)?;
+    assert_eq!(max_diff_any(&before, &after)?, 0.0, "frozen weights moved");
+    let m = pearl_train::metrics::read_metrics(&out.join("metrics.jsonl"))?;
+    assert!(m.iter().all(|r| r.get("loss").is_some_and(f64::is_finite)));
+    let w = weights(&out)?;
+    assert!(w.values().all(|t| t.dtype() == DType::BF16));
+    let loaded = pearl_model::checkpoint::load(
+        &checkpoint_dir(&out),
+        None,
+        |_| false,
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    assert_eq!(loaded.manifest.step, 2);
+    Ok(())
+}
+
+/// `max_diff` for tensors of any float dtype.
+fn max_diff_any(a: &Snap, b: &Snap) -> anyhow::Result<f32> {
+    let f = |s: &Snap| -> anyhow::Result<Snap> {
+        s.iter()
+            .map(|(k, t)| Ok((k.clone(), t.to_dtype(DType::F32)?)))
+            .collect()
+    };
+    max_diff(&f(a)?, &f(b)?)
 }

@@ -83,6 +83,18 @@ pub struct TrainArgs {
     /// Steps of the action-MSE warm-up omega(n) (paper: 1000; shorten for short CPU runs).
     #[arg(long)]
     pub mse_warmup: Option<usize>,
+    /// Compute precision: `f32`, or `bf16` (bf16 weights / activations / gradients, f32 loss and
+    /// AdamW master weights; meant for `--device cuda`, also runs on the CPU).
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
+}
+
+fn precision(name: &str) -> anyhow::Result<candle_core::DType> {
+    match name {
+        "f32" => Ok(candle_core::DType::F32),
+        "bf16" => Ok(candle_core::DType::BF16),
+        other => anyhow::bail!("unknown --precision `{other}` (f32 or bf16)"),
+    }
 }
 
 pub fn device(name: &str) -> anyhow::Result<candle_core::Device> {
@@ -184,6 +196,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
         &a.out,
         data.bos_id,
         data.pad_id,
+        precision(&x.precision)?,
         &a.device,
     )?;
     runner::run(&stage, &data, &a, optimisation(&a, &cfg))?;

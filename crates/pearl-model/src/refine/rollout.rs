@@ -65,7 +65,9 @@ impl RefinementLoop {
         noise: &RolloutNoise,
         train: bool,
     ) -> Result<Tensor> {
-        let o = wm.imagine(q_k, noise, train)?;
+        // The frozen world model may run in another precision than the policy (f32 under a
+        // bf16 policy): hand its output back in the query's dtype.
+        let o = wm.imagine(q_k, noise, train)?.to_dtype(q_k.dtype())?;
         if self.detach_world_model {
             Ok(o.detach())
         } else {

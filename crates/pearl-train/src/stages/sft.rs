@@ -4,10 +4,11 @@
 
 use std::path::{Path, PathBuf};
 
-use candle_core::DType;
+use candle_core::{DType, Tensor};
 use pearl_data::BatchTensors;
 use pearl_model::checkpoint::{self, FrozenSources, Manifest, STATS_FILE, TOKENIZER_FILE};
 use pearl_model::params::trainable_sft;
+use pearl_model::policy::build_world_model;
 use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
@@ -24,6 +25,8 @@ pub struct SftStage {
     artifacts: PathBuf,
     bos_id: u32,
     pad_id: u32,
+    /// Compute precision (f32, or bf16 with f32 master weights in AdamW and an f32 loss).
+    dtype: DType,
 }
 
 /// Loss weights of a config (Table 9).
@@ -53,7 +56,8 @@ pub fn prompt_rows(b: &BatchTensors) -> candle_core::Result<Vec<Vec<u32>>> {
 impl SftStage {
     /// `world_model`: the `world_model.safetensors` to freeze (None only with
     /// `--allow-untrained-wm`); `artifacts`: where `dataset_statistics.json` and `tokenizer.json`
-    /// were written.
+    /// were written; `dtype`: the compute precision (`F32`, or `BF16`: weights, activations and
+    /// gradients in bf16, AdamW's master weights and moments and the loss in f32).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
         cfg: &PearlConfig,
@@ -62,13 +66,20 @@ impl SftStage {
         artifacts: &Path,
         bos_id: u32,
         pad_id: u32,
+        dtype: DType,
         dev: &candle_core::Device,
     ) -> anyhow::Result<Self> {
+        if !matches!(dtype, DType::F32 | DType::BF16) {
+            anyhow::bail!("training precision must be f32 or bf16, got {dtype:?}");
+        }
         let store = ParamStore::new(seed, trainable_sft);
         if let Some(wm) = &world_model {
             store.load_safetensors(wm, "", dev)?;
         }
-        let policy = PearlPolicy::new(cfg, store.vb(DType::F32, dev))?;
+        // The frozen world model stays in f32 (its DDIM rollout and convolutions; candle's CPU
+        // conv has no bf16 matmul); the policy runs in `dtype`.
+        let wm = build_world_model(cfg, store.vb(DType::F32, dev).pp("world_model"))?;
+        let policy = PearlPolicy::with_world_model(cfg, store.vb(dtype, dev), wm)?;
         if world_model.is_some() {
             store.require_loaded(
                 |n| n.starts_with("world_model."),
@@ -89,6 +100,7 @@ impl SftStage {
             artifacts: artifacts.to_path_buf(),
             bos_id,
             pad_id,
+            dtype,
         })
     }
 
@@ -104,8 +116,8 @@ impl SftStage {
         train: bool,
     ) -> anyhow::Result<crate::losses::SftLoss> {
         let input = PolicyInput::from_prompt_rows(
-            b.images.clone(),
-            b.proprio.clone(),
+            b.images.to_dtype(self.dtype)?,
+            b.proprio.to_dtype(self.dtype)?,
             &prompt_rows(b)?,
             self.bos_id,
             self.pad_id,
@@ -119,12 +131,23 @@ impl SftStage {
             },
             rng,
         )?;
-        let q_star = self.policy.teacher_condition(&b.teacher)?;
+        let q_star = self
+            .policy
+            .teacher_condition(&b.teacher)?
+            .to_dtype(DType::F32)?;
+        // The loss is computed in f32 whatever the compute precision.
+        let f32 = |t: &Tensor| t.to_dtype(DType::F32);
+        let queries = out
+            .trace
+            .queries()
+            .iter()
+            .map(f32)
+            .collect::<candle_core::Result<Vec<_>>>()?;
         Ok(sft_objective(
             step,
-            &out.actions,
+            &f32(&out.actions)?,
             &b.actions,
-            &out.trace.queries(),
+            &queries,
             &q_star,
             &self.weights,
         )?)
