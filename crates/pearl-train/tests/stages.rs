@@ -61,6 +61,14 @@ fn write_dataset(dir: &Path) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// A temporary directory holding the tiny dataset under `data/`.
+fn fresh_dataset() -> anyhow::Result<(tempfile::TempDir, std::path::PathBuf)> {
+    let tmp = tempfile::tempdir()?;
+    let data = tmp.path().join("data");
+    write_dataset(&data)?;
+    Ok((tmp, data))
+}
+
 fn args(data: &Path, out: &Path, steps: u64) -> StageArgs {
     let mut a = StageArgs::new("small", data.to_path_buf(), steps, out.to_path_buf());
     a.batch_size = Some(2);
@@ -134,9 +142,7 @@ fn max_diff(a: &HashMap<String, Tensor>, b: &HashMap<String, Tensor>) -> anyhow:
 
 #[test]
 fn sft_resume_is_exact_and_only_trainable_weights_move() -> anyhow::Result<()> {
-    let tmp = tempfile::tempdir()?;
-    let data = tmp.path().join("data");
-    write_dataset(&data)?;
+    let (tmp, data) = fresh_dataset()?;
 
     // Uninterrupted: 4 steps.
     let full = tmp.path().join("full");
@@ -273,9 +279,7 @@ fn rl_optimisation(stage: &pearl_train::stages::rl::RlStage, steps: u64) -> Opti
 #[test]
 fn rl_updates_only_refinement_and_writes_a_loadable_policy_checkpoint() -> anyhow::Result<()> {
     use pearl_train::stages::runner::Stage;
-    let tmp = tempfile::tempdir()?;
-    let data_dir = tmp.path().join("data");
-    write_dataset(&data_dir)?;
+    let (tmp, data_dir) = fresh_dataset()?;
     let sft = tmp.path().join("sft");
     run_sft(&args(&data_dir, &sft, 2))?;
 
@@ -361,9 +365,7 @@ fn rl_updates_only_refinement_and_writes_a_loadable_policy_checkpoint() -> anyho
 
 #[test]
 fn rl_step_is_deterministic_given_the_seed() -> anyhow::Result<()> {
-    let tmp = tempfile::tempdir()?;
-    let data_dir = tmp.path().join("data");
-    write_dataset(&data_dir)?;
+    let (tmp, data_dir) = fresh_dataset()?;
     let sft = tmp.path().join("sft");
     run_sft(&args(&data_dir, &sft, 1))?;
     let a = args(&data_dir, &tmp.path().join("rl"), 1);
@@ -384,9 +386,7 @@ fn rl_step_is_deterministic_given_the_seed() -> anyhow::Result<()> {
 
 #[test]
 fn bf16_sft_trains_and_its_checkpoint_loads_in_f32() -> anyhow::Result<()> {
-    let tmp = tempfile::tempdir()?;
-    let data = tmp.path().join("data");
-    write_dataset(&data)?;
+    let (tmp, data) = fresh_dataset()?;
     let out = tmp.path().join("bf16");
     let (before, after) = run_sft_in(&args(&data, &out, 2), DType::BF16)?;
     assert_eq!(max_diff_any(&before, &after)?, 0.0, "frozen weights moved");
