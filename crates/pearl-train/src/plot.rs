@@ -36,7 +36,7 @@ const TITLES: [&str; 9] = [
     "learning rate",
     "gradient norm",
     "validation",
-    "CRG-PRL score per round",
+    "CRG-PRL score per round (running mean)",
     "group reward std per round",
     "guardrails (KL, edit, BC)",
     "PPO clip fraction",
@@ -83,6 +83,16 @@ fn panels(records: &[MetricRecord]) -> Vec<Panel> {
             }
         }
     }
+    let raw = std::mem::take(&mut ps[4].series);
+    ps[4].series = raw
+        .into_iter()
+        .map(|(k, pts)| {
+            (
+                format!("{k} (mean of {SCORE_WINDOW})"),
+                running_mean(&pts, SCORE_WINDOW),
+            )
+        })
+        .collect();
     for (i, p) in ps.iter_mut().enumerate() {
         let all_pos = p.series.values().flatten().all(|(_, y)| *y > 0.0);
         if (i == 0 || i == 3) && all_pos && !p.series.is_empty() {
@@ -114,6 +124,37 @@ fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
     (lo - pad, hi + pad)
 }
 
+/// A y tick label that stays readable for tiny ranges (learning rates, KL near 0).
+fn tick_label(y: f64, span: f64) -> String {
+    if y.abs() <= span.abs() * 1e-6 {
+        "0".into()
+    } else if span > 0.0 && span < 1e-2 || (y != 0.0 && y.abs() < 1e-3) {
+        format!("{y:.2e}")
+    } else if span < 1.0 {
+        format!("{y:.3}")
+    } else {
+        format!("{y:.1}")
+    }
+}
+
+/// Trailing running mean over `window` points (CRG-PRL's per-step scores vary with the batch's
+/// samples far more than between rounds; the mean shows the trend).
+fn running_mean(pts: &[(f64, f64)], window: usize) -> Vec<(f64, f64)> {
+    let mut out = Vec::with_capacity(pts.len());
+    let mut sum = 0.0;
+    for (i, &(x, y)) in pts.iter().enumerate() {
+        sum += y;
+        if i >= window {
+            sum -= pts[i - window].1;
+        }
+        out.push((x, sum / (i + 1).min(window) as f64));
+    }
+    out
+}
+
+/// Score panel: running mean over this many steps.
+const SCORE_WINDOW: usize = 10;
+
 /// Draw the panels into `path`; `text == false` draws no text at all (no font available).
 fn draw(path: &Path, panels: &[Panel], text: bool) -> Result<()> {
     let e = |e: &dyn std::fmt::Display| anyhow!("plotting `{}`: {e}", path.display());
@@ -138,12 +179,14 @@ fn draw(path: &Path, panels: &[Panel], text: bool) -> Result<()> {
                 .y_label_area_size(64);
         }
         let mut chart = b.build_cartesian_2d(x0..x1, y0..y1).map_err(|x| e(&x))?;
+        let yfmt = |y: &f64| tick_label(*y, y1 - y0);
         let mut mesh = chart.configure_mesh();
         if text {
             mesh.x_desc("step")
                 .x_labels(6)
                 .y_labels(6)
-                .x_label_formatter(&|x| format!("{x:.0}"));
+                .x_label_formatter(&|x| format!("{x:.0}"))
+                .y_label_formatter(&yfmt);
         } else {
             mesh.x_labels(0).y_labels(0);
         }
@@ -243,6 +286,20 @@ mod tests {
         draw(&p2, &ps, false)?;
         assert!(std::fs::metadata(&p2)?.len() > 100);
         Ok(())
+    }
+
+    #[test]
+    fn running_mean_and_tick_labels() {
+        let pts: Vec<(f64, f64)> = (0..5).map(|i| (i as f64, i as f64)).collect();
+        let m = running_mean(&pts, 2);
+        assert_eq!(
+            m.iter().map(|p| p.1).collect::<Vec<_>>(),
+            vec![0.0, 0.5, 1.5, 2.5, 3.5]
+        );
+        assert_eq!(tick_label(1e-5, 1e-5), "1.00e-5");
+        assert_eq!(tick_label(0.25, 0.5), "0.250");
+        assert_eq!(tick_label(12.0, 30.0), "12.0");
+        assert_eq!(tick_label(6.9e-18, 0.08), "0", "float noise at a zero tick");
     }
 
     #[test]
