@@ -31,6 +31,8 @@ enum Command {
     TrainReward(cmd::train_reward::TrainRewardArgs),
     /// CRG-PRL reinforcement of a supervised checkpoint's refinement (paper Sec. 3.5).
     Rl(cmd::rl::RlArgs),
+    /// Mean process reward of a checkpoint's own final plan on held-out samples.
+    RlScore(cmd::rl::RlScoreArgs),
     /// Serve a policy (openpi websocket at `/`, OFT `POST /act`, `GET /healthz`).
     Serve(cmd::serve::ServeArgs),
     /// Evaluate a policy in Meta-World or LIBERO (server + simulator driver).
@@ -58,6 +60,7 @@ fn main() {
         Command::Serve(a) => cmd::serve::run(a),
         Command::TrainReward(a) => cmd::train_reward::run(a),
         Command::Rl(a) => cmd::rl::run(a),
+        Command::RlScore(a) => cmd::rl::run_score(a),
         Command::Data(c) => cmd::data::run(c),
     };
     if let Err(e) = result {

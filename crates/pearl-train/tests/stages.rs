@@ -381,6 +381,11 @@ fn rl_step_is_deterministic_given_the_seed() -> anyhow::Result<()> {
     let (x, y, z) = (run(3)?, run(3)?, run(4)?);
     assert_eq!(x, y, "same seed, same rollout buffer and loss");
     assert_ne!(x, z, "another seed draws other branches");
+    // The policy's own final-plan reward: one per sample, finite, seeded.
+    let r = stage.final_reward(&b, &mut Rng::new(5))?;
+    assert_eq!(r.len(), 2);
+    assert!(r.iter().all(|x| x.is_finite()));
+    assert_eq!(r, stage.final_reward(&b, &mut Rng::new(5))?);
     Ok(())
 }
 

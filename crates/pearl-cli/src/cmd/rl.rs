@@ -184,6 +184,81 @@ pub fn run(x: RlArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+#[derive(Args)]
+pub struct RlScoreArgs {
+    /// A policy checkpoint (SFT or RL run, or its `checkpoint/`).
+    #[arg(long)]
+    pub checkpoint: PathBuf,
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// `learned:RUN_DIR` or `robometer:http://HOST:PORT`.
+    #[arg(long)]
+    pub scorer: String,
+    /// Held-out batches to score.
+    #[arg(long, default_value_t = 8)]
+    pub batches: usize,
+    #[arg(long, default_value_t = 4)]
+    pub batch_size: usize,
+    /// Imagined frames per score (paper: 3).
+    #[arg(long, default_value_t = 3)]
+    pub h_judge: usize,
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Where the data set-up writes its statistics / tokenizer (compared with the checkpoint's).
+    #[arg(long, default_value = "runs/rl_score")]
+    pub out: PathBuf,
+}
+
+/// `pearl rl-score`: mean process reward of a checkpoint's own final plan on held-out samples
+/// (the quantity CRG-PRL raises, measured without exploration), printed as JSON.
+pub fn run_score(x: RlScoreArgs) -> anyhow::Result<()> {
+    let dev = candle_core::Device::Cpu;
+    let dir = checkpoint::resolve_dir(&x.checkpoint);
+    let cfg = checkpoint::read_config(&dir)?;
+    let mut a = StageArgs::new(&cfg.preset, x.dataset.clone(), 1, x.out.clone());
+    a.seed = x.seed;
+    a.val_batches = x.batches.max(1);
+    let data = setup(&a, &a.out)?;
+    check_same_artifacts(&dir, &a.out)?;
+    let rl = RlConfig {
+        h_judge: x.h_judge,
+        ..RlConfig::paper()
+    };
+    let stage = RlStage::load(
+        &dir,
+        rl,
+        scorer_from_spec(&x.scorer, &dev)?,
+        data.ds.tasks().to_vec(),
+        &dev,
+    )?
+    .with_prompt_ids(data.bos_id, data.pad_id);
+    let mut rewards = vec![];
+    for (i, b) in data.val_batches(&a, x.batch_size)?.iter().enumerate() {
+        let b = b.to_tensors(&dev)?;
+        let mut rng = pearl_nn::rng::Rng::derive(x.seed, &format!("rl-score/{i}"));
+        rewards.extend(stage.final_reward(&b, &mut rng)?);
+    }
+    if rewards.is_empty() {
+        anyhow::bail!("no held-out samples to score in {}", x.dataset.display());
+    }
+    let n = rewards.len() as f64;
+    let mean = rewards.iter().map(|&r| r as f64).sum::<f64>() / n;
+    let var = rewards
+        .iter()
+        .map(|&r| (r as f64 - mean).powi(2))
+        .sum::<f64>()
+        / (n - 1.0).max(1.0);
+    let out = serde_json::json!({
+        "checkpoint": dir,
+        "samples": rewards.len(),
+        "mean_reward": mean,
+        "sem": (var / n).sqrt(),
+        "rewards": rewards,
+    });
+    println!("{}", serde_json::to_string_pretty(&out)?);
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

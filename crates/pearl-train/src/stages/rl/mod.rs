@@ -314,6 +314,44 @@ impl RlStage {
         })
     }
 
+    /// The process reward of the deterministic policy's own final plan: the extra reward-only
+    /// rollout of App. B.3 on `z^base_K` (`q = q_anchor + beta_{K-1} P_plan(z_K)`), its
+    /// `H_judge`-frame AR extension and the scorer, per sample. No exploration (a single
+    /// "branch" with sigma = 0 is exactly `z^base_K`). Used to ask whether RL raised the
+    /// scorer's reward of the futures the policy imagines (`pearl rl-score`).
+    pub fn final_reward(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<Vec<f32>> {
+        let k_rounds = self.cfg.refine.k;
+        let input = prompt_input(b, self.bos_id, self.pad_id)?;
+        let instructions = self.instructions(b)?;
+        let wm = self.policy.world_model().as_ref();
+        let noise = self
+            .policy
+            .rollout_noise(b.images.dim(0)?, rng, DType::F32)?;
+        let base = base_path(&self.policy, &input, wm, &noise, rng)?;
+        let single = RlConfig {
+            m: 1,
+            ..self.rl.clone()
+        };
+        let sigma = vec![0.0; k_rounds];
+        let settings = BranchSettings {
+            rl: &single,
+            sigma: &sigma,
+            view: 0,
+            scorer: self.scorer.as_ref(),
+            instructions: &instructions,
+        };
+        let last = branch_round(
+            &self.policy,
+            wm,
+            &base,
+            &noise,
+            k_rounds - 1,
+            &settings,
+            rng,
+        )?;
+        Ok(last.rewards)
+    }
+
     /// Write `rl_config.json` and `write_back_scale.json` into `dir`.
     pub fn save_settings(&self, dir: &Path) -> anyhow::Result<()> {
         std::fs::create_dir_all(dir)?;
