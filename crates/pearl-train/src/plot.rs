@@ -128,10 +128,12 @@ fn range(vals: impl Iterator<Item = f64>) -> (f64, f64) {
 fn tick_label(y: f64, span: f64) -> String {
     if y.abs() <= span.abs() * 1e-6 {
         "0".into()
-    } else if span > 0.0 && span < 1e-2 || (y != 0.0 && y.abs() < 1e-3) {
+    } else if y.abs() < 1e-3 {
         format!("{y:.2e}")
     } else if span < 1.0 {
-        format!("{y:.3}")
+        // Enough decimals to tell neighbouring ticks apart.
+        let d = (-(span.max(1e-12)).log10()).ceil() as usize + 2;
+        format!("{y:.*}", d.clamp(3, 8))
     } else {
         format!("{y:.1}")
     }
@@ -298,6 +300,7 @@ mod tests {
         );
         assert_eq!(tick_label(1e-5, 1e-5), "1.00e-5");
         assert_eq!(tick_label(0.25, 0.5), "0.250");
+        assert_eq!(tick_label(-1.4171, 0.002), "-1.41710");
         assert_eq!(tick_label(12.0, 30.0), "12.0");
         assert_eq!(tick_label(6.9e-18, 0.08), "0", "float noise at a zero tick");
     }
