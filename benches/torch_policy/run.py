@@ -1,7 +1,8 @@
 """Interleaved A B A B: `pearl bench` (candle) vs the PyTorch eager stand-in with the same shapes.
 
-Usage: .venv-bench/bin/python benches/torch_policy/run.py [--rounds 3] [--iters 10]
+Usage: .venv-bench/bin/python benches/torch_policy/run.py [--rounds 3] [--iters 10] [--train]
 Prints a Markdown table of median latencies (median over rounds) and the candle/PyTorch ratio.
+`--train` compares supervised training steps (K = 4, batch 32 by default; see torch_policy.py).
 """
 import argparse
 import json
@@ -16,16 +17,17 @@ PEARL = os.environ.get("PEARL", str(ROOT / "target/release/pearl"))
 SETTINGS = [(0, 1), (4, 1), (0, 8), (4, 8)]
 
 
-def pearl_median(k, b, iters):
-    out = subprocess.run([PEARL, "bench", "--k", str(k), "--horizon", "8", "--batch", str(b), "--iters", str(iters)],
-                         check=True, capture_output=True, text=True, env={**os.environ, "RAYON_NUM_THREADS": "1"}).stdout
+def pearl_median(k, b, iters, train=False):
+    cmd = [PEARL, "bench", "--k", str(k), "--horizon", "8", "--batch", str(b), "--iters", str(iters)] + (["--train"] if train else [])
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True, env={**os.environ, "RAYON_NUM_THREADS": "1"}).stdout
     row = [l for l in out.splitlines() if l.startswith(f"| {k} | 8 | {b} |")][0]
     return float(row.split("|")[4])
 
 
-def torch_median(k, b, iters):
+def torch_median(k, b, iters, train=False):
     out = subprocess.run([sys.executable, str(Path(__file__).parent / "torch_policy.py"), "--k", str(k), "--batch", str(b),
-                          "--iters", str(iters), "--threads", "1"], check=True, capture_output=True, text=True).stdout
+                          "--iters", str(iters), "--threads", "1"] + (["--train"] if train else []),
+                         check=True, capture_output=True, text=True).stdout
     return json.loads(out.strip().splitlines()[-1])["median_ms"]
 
 
@@ -33,13 +35,16 @@ def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--iters", type=int, default=10)
+    ap.add_argument("--train", action="store_true")
     a = ap.parse_args()
-    res = {s: ([], []) for s in SETTINGS}
+    settings = [(4, 8), (4, 32)] if a.train else SETTINGS
+    res = {s: ([], []) for s in settings}
     for _ in range(a.rounds):
-        for k, b in SETTINGS:
-            res[(k, b)][0].append(pearl_median(k, b, a.iters))
-            res[(k, b)][1].append(torch_median(k, b, a.iters))
-    print("| K | batch | candle (ms) | PyTorch eager (ms) | ratio |\n|---|---|---|---|---|")
+        for k, b in settings:
+            res[(k, b)][0].append(pearl_median(k, b, a.iters, a.train))
+            res[(k, b)][1].append(torch_median(k, b, a.iters, a.train))
+    what = "train step" if a.train else "query"
+    print(f"| K | batch | candle {what} (ms) | PyTorch eager (ms) | ratio |\n|---|---|---|---|---|")
     for (k, b), (c, t) in res.items():
         mc, mt = statistics.median(c), statistics.median(t)
         print(f"| {k} | {b} | {mc:.1f} | {mt:.1f} | {mc / mt:.2f} |")

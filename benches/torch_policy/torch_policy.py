@@ -2,7 +2,13 @@
 shapes and token counts as `pearl bench` (random weights; only the cost matters).
 
 Prints one JSON line: {"k": K, "batch": B, "median_ms": ..., "p90_ms": ...}.
-Usage: python torch_policy.py --k 4 --batch 1 --iters 10 [--threads 1]
+Usage: python torch_policy.py --k 4 --batch 1 --iters 10 [--threads 1] [--train]
+
+`--train` times a supervised step instead (as `pearl bench --train`): LoRA rank 16 on the
+backbone's linear layers with their base weights frozen (the towers' attention projections
+have no adapter here), frozen world model with gradients flowing through it into the queries,
+every PearlVLA module trainable; loss `25 * MSE(actions, target)`, backward, global-norm clip
+1.0, `torch.optim.AdamW` (PyTorch's default single-tensor path, the fair eager baseline).
 """
 import argparse
 import json
@@ -178,15 +184,78 @@ class SmallPearl(nn.Module):
         return self.head_out(x)
 
 
+class LoRA(nn.Module):
+    """A frozen `nn.Linear` plus a rank-r adapter (B initialised at zero, as in PEFT)."""
+
+    def __init__(self, base, r=16):
+        super().__init__()
+        self.base = base
+        for p in base.parameters():
+            p.requires_grad_(False)
+        self.a = nn.Parameter(torch.randn(r, base.in_features) * 0.01)
+        self.b = nn.Parameter(torch.zeros(base.out_features, r))
+
+    def forward(self, x):
+        return self.base(x) + (x @ self.a.t()) @ self.b.t()
+
+
+def add_lora(module):
+    for name, child in module.named_children():
+        if isinstance(child, nn.MultiheadAttention):
+            continue  # its projections are read as raw weights by the fused kernel
+        if isinstance(child, nn.Linear):
+            setattr(module, name, LoRA(child))
+        else:
+            add_lora(child)
+
+
+def sft_setup(m):
+    """Freeze what Pearl's SFT freezes; return the trainable parameters."""
+    for part in [m.patch_d, m.patch_s, m.dino, m.siglip, m.proj, m.llm, m.embed]:
+        for p in part.parameters():
+            p.requires_grad_(False)
+    for part in [m.dino, m.siglip, m.proj, m.llm]:
+        add_lora(part)
+    for part in [m.wm_in, m.wm_t, m.dit, m.wm_out]:
+        for p in part.parameters():
+            p.requires_grad_(False)
+    return [p for p in m.parameters() if p.requires_grad]
+
+
+def train_latencies(a):
+    m = SmallPearl().train()
+    params = sft_setup(m)
+    opt = torch.optim.AdamW(params, lr=2e-4, weight_decay=0.01)
+    imgs, prop, text = torch.rand(a.batch, 2, 3, 64, 64), torch.rand(a.batch, 8, 4), torch.randint(3, 60, (a.batch, 16))
+    target = torch.randn(a.batch, 8, 4)
+    lat = []
+    for i in range(a.iters + 1):
+        t = time.perf_counter()
+        loss = 25.0 * F.mse_loss(m(imgs, prop, text, a.k), target)
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 1.0)
+        opt.step()
+        if i >= 1:
+            lat.append((time.perf_counter() - t) * 1e3)
+    return lat
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--k", type=int, default=4)
     ap.add_argument("--batch", type=int, default=1)
     ap.add_argument("--iters", type=int, default=10)
     ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--train", action="store_true")
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
+    if a.train:
+        lat = sorted(train_latencies(a))
+        print(json.dumps({"k": a.k, "batch": a.batch, "train": True, "median_ms": lat[len(lat) // 2],
+                          "p90_ms": lat[math.ceil(0.9 * (len(lat) - 1))]}))
+        return
     m = SmallPearl().eval()
     imgs, prop, text = torch.rand(a.batch, 2, 3, 64, 64), torch.rand(a.batch, 8, 4), torch.randint(3, 60, (a.batch, 16))
     lat = []
@@ -197,7 +266,7 @@ def main():
             if i >= 2:
                 lat.append((time.perf_counter() - t) * 1e3)
     lat.sort()
-    print(json.dumps({"k": a.k, "batch": a.batch, "median_ms": lat[len(lat) // 2], "p90_ms": lat[int(0.9 * (len(lat) - 1))]}))
+    print(json.dumps({"k": a.k, "batch": a.batch, "median_ms": lat[len(lat) // 2], "p90_ms": lat[math.ceil(0.9 * (len(lat) - 1))]}))
 
 
 if __name__ == "__main__":

@@ -27,6 +27,12 @@ pub struct BenchArgs {
     pub horizon: Vec<usize>,
     #[arg(long, value_delimiter = ',', default_value = "1,8")]
     pub batch: Vec<usize>,
+    /// Time supervised training steps instead of queries: forward with the differentiable ops,
+    /// `25 * action MSE`, backward through the frozen world model, global-norm clipping and the
+    /// fused AdamW update of every SFT-trainable tensor (the teacher condition and the DCT /
+    /// alignment terms are left out, as in `benches/torch_policy/torch_policy.py --train`).
+    #[arg(long)]
+    pub train: bool,
 }
 
 #[derive(Default, Clone, Copy)]
@@ -89,8 +95,55 @@ fn pct(v: &mut [f64], q: f64) -> f64 {
     v[i]
 }
 
+/// Median and p90 wall time (ms) of SFT-style training steps (see [`BenchArgs::train`]).
+fn train_steps(cfg: &PearlConfig, k: usize, b: usize, iters: usize) -> anyhow::Result<(f64, f64)> {
+    let dev = Device::Cpu;
+    let store = ParamStore::new(0, trainable_sft);
+    let policy = PearlPolicy::new(cfg, store.vb(DType::F32, &dev))?;
+    let vars = store.vars();
+    let var_list = pearl_nn::optim::vars_of(&vars);
+    let mut opt = pearl_nn::optim::AdamW::new(vars, pearl_nn::optim::AdamWConfig::paper_sft())?;
+    let mut rng = Rng::new(1);
+    let input = synthetic_input(cfg, b, 16, &mut rng, &dev)?;
+    let (h, ad) = (cfg.action_head.horizon, cfg.action_head.action_dim);
+    let target = rng.randn((b, h, ad), DType::F32, &dev)?;
+    let opts = pearl_model::ForwardOptions {
+        k,
+        train: true,
+        plan_noise: true,
+    };
+    let mut lat = vec![];
+    for i in 0..iters + 1 {
+        let t = Instant::now();
+        let out = policy.forward(&input, opts, &mut rng)?;
+        let loss = (pearl_train::losses::action_mse(&out.actions, &target)? * 25.0)?;
+        let mut grads = loss.backward()?;
+        pearl_nn::optim::clip_grad_norm(&mut grads, &var_list, 1.0)?;
+        opt.step(&grads)?;
+        if i > 0 {
+            lat.push(ms(t)); // the first step allocates the optimizer state
+        }
+    }
+    Ok((pct(&mut lat, 0.5), pct(&mut lat, 0.9)))
+}
+
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     let dev = Device::Cpu;
+    if a.train {
+        println!("| K | H | batch | train step median (ms) | p90 (ms) |");
+        println!("|---|---|---|---|---|");
+        for &h in &a.horizon {
+            let mut cfg = PearlConfig::preset(&a.preset)?;
+            cfg.action_head.horizon = h;
+            for &k in &a.k {
+                for &b in &a.batch {
+                    let (med, p90) = train_steps(&cfg, k, b, a.iters.max(1))?;
+                    println!("| {k} | {h} | {b} | {med:.1} | {p90:.1} |");
+                }
+            }
+        }
+        return Ok(());
+    }
     println!("| K | H | batch | latency median (ms) | p90 (ms) | throughput (Hz) | backbone | world model | refine | head |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
     for &h in &a.horizon {
