@@ -95,8 +95,14 @@ pub trait LatentWorldModel {
     fn num_patch_tokens(&self) -> usize;
     /// Latent (B, V, C, F, h, w) -> images (B, V, F, 3, S, S) in [0, 1].
     fn decode_frames(&self, latent: &Tensor) -> Result<Tensor>;
+    /// Condition of the next autoregressive call from already decoded imagined frames
+    /// `(B, V, F, 3, S, S)` (as [`Self::decode_frames`] returns them).
+    fn condition_from_frames(&self, frames: &Tensor) -> Result<Tensor>;
     /// Condition of the next autoregressive call: decode the imagined frames and re-encode them.
-    fn condition_from_future(&self, latent: &Tensor) -> Result<Tensor>;
+    /// (A caller that also needs the frames decodes once and uses [`Self::condition_from_frames`].)
+    fn condition_from_future(&self, latent: &Tensor) -> Result<Tensor> {
+        self.condition_from_frames(&self.decode_frames(latent)?)
+    }
     /// A fresh rollout-noise template for `batch` rows.
     fn rollout_noise(&self, batch: usize, rng: &mut Rng) -> Result<RolloutNoise>;
 }
@@ -417,8 +423,8 @@ impl<C: LatentCodec> LatentWorldModel for Uwm<C> {
     /// CRG-PRL autoregressive extension (paper App. B.3): the 2 imagined frames of each view
     /// become the next observation window (decoded, re-encoded; no resize/crop, the decoded
     /// frames are already at the ResNet's input size).
-    fn condition_from_future(&self, latent: &Tensor) -> Result<Tensor> {
-        self.encode_condition_preprocessed(&self.decode_frames(latent)?)
+    fn condition_from_frames(&self, frames: &Tensor) -> Result<Tensor> {
+        self.encode_condition_preprocessed(frames)
     }
 
     fn rollout_noise(&self, batch: usize, rng: &mut Rng) -> Result<RolloutNoise> {

@@ -60,8 +60,8 @@ impl LatentWorldModel for CountingWorldModel<'_> {
     fn decode_frames(&self, latent: &Tensor) -> CResult<Tensor> {
         self.inner.decode_frames(latent)
     }
-    fn condition_from_future(&self, latent: &Tensor) -> CResult<Tensor> {
-        self.inner.condition_from_future(latent)
+    fn condition_from_frames(&self, frames: &Tensor) -> CResult<Tensor> {
+        self.inner.condition_from_frames(frames)
     }
     fn rollout_noise(&self, batch: usize, rng: &mut Rng) -> CResult<RolloutNoise> {
         self.inner.rollout_noise(batch, rng)
@@ -198,16 +198,15 @@ pub fn branch_round(
     let rows: Vec<u32> = (0..b * m).map(|r| (r / m) as u32).collect();
     let noise = noise.select(&rows)?;
     let mut frames: Vec<Vec<FrameRgb>> = vec![Vec::with_capacity(s.rl.h_judge); b * m];
-    let mut o = wm.imagine(&q, &noise, false)?;
+    // Each call's frames are decoded once: kept for the scorer and re-encoded as the next
+    // call's condition.
+    let mut images = wm.decode_frames(&wm.imagine(&q, &noise, false)?)?;
     for h in 0..s.rl.h_judge {
         if h > 0 {
-            let cond = wm.condition_from_future(&o)?;
-            o = wm.imagine(&cond, &noise, false)?;
+            let cond = wm.condition_from_frames(&images)?;
+            images = wm.decode_frames(&wm.imagine(&cond, &noise, false)?)?;
         }
-        for (seq, f) in frames
-            .iter_mut()
-            .zip(frames_rgb(&wm.decode_frames(&o)?, s.view, 0)?)
-        {
+        for (seq, f) in frames.iter_mut().zip(frames_rgb(&images, s.view, 0)?) {
             seq.push(f);
         }
     }
