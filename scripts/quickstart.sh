@@ -1,7 +1,10 @@
 #!/usr/bin/env bash
-# The main job on the small preset, end to end on a CPU: record Meta-World demonstrations,
-# train the VAE, the world model and PearlVLA, then evaluate the policy in Meta-World.
-# Step counts are sized for a 2-core machine (~40 min); scale them with STEPS_SCALE=2 etc.
+# The main job on the small preset, end to end on a CPU: record Meta-World demonstrations, check
+# the frozen world model on them, train PearlVLA against it, then evaluate the policy in
+# Meta-World. The world model is the committed one (assets/small-world-model, made by
+# scripts/train_world_model.sh on the 45 other MT50 tasks' video), as the paper starts from a
+# post-trained UWM; TRAIN_WM=1 retrains it first (~2 h more). Sized for a 2-core machine
+# (~45 min); scale the SFT steps with STEPS_SCALE=2 etc.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PEARL=${PEARL:-target/release/pearl}
@@ -17,13 +20,15 @@ if [ ! -f "$DATA/meta/info.json" ]; then
   .venv/bin/pearl-sim record-metaworld --tasks "$TASKS" --episodes 20 --seed 0 --image-size 64 --out "$DATA"
 fi
 "$PEARL" data stats "$DATA" --json > "$OUT/dataset_stats.json"
-"$PEARL" train-vae --preset small --dataset "$DATA" --steps $((100 * S)) --batch-size 8 --lr 1e-3 --warmup 10 \
-  --val-every 50 --ckpt-every 50 --out "$OUT/vae"
-"$PEARL" train-wm --preset small --dataset "$DATA" --steps $((300 * S)) --batch-size 8 --lr 1e-3 --warmup 20 \
-  --val-every 50 --ckpt-every 100 --out "$OUT/wm" --vae "$OUT/vae"
+WM=${WM:-assets/small-world-model}
+if [ "${TRAIN_WM:-0}" = "1" ]; then
+  OUT="$OUT/world_model" DATA="$DATA" TASKS="$TASKS" bash scripts/train_world_model.sh
+  WM="$OUT/world_model/wm"
+fi
+"$PEARL" wm-eval --world-model "$WM" --dataset "$DATA" --out "$OUT/wm_eval"
 "$PEARL" train --preset small --dataset "$DATA" --steps $((1000 * S)) --batch-size 8 --lr 5e-4 --warmup 50 --mse-warmup 100 \
-  --val-every 100 --ckpt-every 200 --out "$OUT/sft" --world-model "$OUT/wm"
+  --val-every 100 --ckpt-every 200 --out "$OUT/sft" --world-model "$WM"
 "$PEARL" plot "$OUT/sft" > /dev/null
-"$PEARL" eval --checkpoint "$OUT/sft" --sim metaworld --tasks "$TASKS" --episodes "${EPISODES:-5}" \
+"$PEARL" eval --checkpoint "$OUT/sft" --sim metaworld --tasks "$TASKS" --episodes "${EPISODES:-10}" \
   --sim-seed 1000 --out "$OUT/eval" --port 0
-echo "results: $OUT/eval/eval_metaworld.{json,png}; curves: $OUT/{vae,wm,sft}/plots/"
+echo "results: $OUT/eval/eval_metaworld.{json,png}; world model: $OUT/wm_eval/; curves: $OUT/sft/plots/"

@@ -25,6 +25,9 @@ enum Command {
     TrainVae(cmd::train::TrainVaeArgs),
     /// Action-free world-model training on a dataset's video.
     TrainWm(cmd::train::TrainWmArgs),
+    /// Imagined vs real futures of a world model on held-out episodes (and a policy's plan
+    /// sensitivity).
+    WmEval(cmd::wm_eval::WmEvalArgs),
     /// Supervised PearlVLA training (paper Sec. 3.4).
     Train(cmd::train::TrainArgs),
     /// Train the learned reward scorer (CRG-PRL's CPU default) on a dataset.
@@ -54,6 +57,7 @@ fn main() {
         Command::TrainVae(a) => cmd::train::run_vae(a),
         Command::TrainWm(a) => cmd::train::run_wm(a),
         Command::Train(a) => cmd::train::run_sft(a),
+        Command::WmEval(a) => cmd::wm_eval::run(a),
         Command::Plot(a) => cmd::plot::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Eval(a) => cmd::eval::run(a),

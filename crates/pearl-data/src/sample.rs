@@ -122,6 +122,9 @@ pub struct Sample {
 #[derive(Clone)]
 pub struct SampleBuilder {
     ds: Arc<LeRobotDataset>,
+    /// Further datasets read after `ds` (world-model / VAE training on several video sources):
+    /// global row `r >= ds.num_frames()` is row `r - offset` of the part whose range holds it.
+    extra: Vec<(usize, Arc<LeRobotDataset>)>,
     spec: SampleSpec,
     proprio_norm: BoundsQ99,
     action_norm: BoundsQ99,
@@ -162,6 +165,7 @@ impl SampleBuilder {
         }
         Ok(Self {
             ds,
+            extra: Vec::new(),
             spec,
             proprio_norm,
             action_norm,
@@ -174,6 +178,47 @@ impl SampleBuilder {
 
     pub fn dataset(&self) -> &Arc<LeRobotDataset> {
         &self.ds
+    }
+
+    /// Append datasets whose rows follow the first one's (global row = offset + local row).
+    /// Each must have the spec's cameras and the same state / action widths; their actions and
+    /// states are normalised with this builder's normalisers.
+    pub fn with_extra_datasets(mut self, datasets: &[Arc<LeRobotDataset>]) -> Result<Self> {
+        for ds in datasets {
+            let (sd, _) = ds.numeric(&self.spec.state_key)?;
+            let (ad, _) = ds.numeric(&self.spec.action_key)?;
+            if sd != self.state_dim || ad != self.action_dim {
+                bail!(
+                    "dataset {} has state/action dims {sd}/{ad}, the first dataset {}/{}",
+                    ds.root().display(),
+                    self.state_dim,
+                    self.action_dim
+                );
+            }
+            for c in &self.spec.cameras {
+                if !ds.feature(c)?.is_visual() {
+                    bail!("camera `{c}` of {} is not image/video", ds.root().display());
+                }
+            }
+            let offset = self.num_rows();
+            self.extra.push((offset, ds.clone()));
+        }
+        Ok(self)
+    }
+
+    /// Rows over all parts.
+    pub fn num_rows(&self) -> usize {
+        self.extra
+            .last()
+            .map_or(self.ds.num_frames(), |(o, d)| o + d.num_frames())
+    }
+
+    /// The part holding global `row` and the row inside it.
+    fn part(&self, row: usize) -> (&Arc<LeRobotDataset>, usize) {
+        match self.extra.iter().rev().find(|(o, _)| row >= *o) {
+            Some((o, d)) => (d, row - o),
+            None => (&self.ds, row),
+        }
     }
 
     pub fn spec(&self) -> &SampleSpec {
@@ -197,8 +242,8 @@ impl SampleBuilder {
     }
 
     /// Build the sample of global frame `row`; `rng` drives the augmentation only.
-    pub fn build(&self, row: usize, rng: &mut Rng) -> Result<Sample> {
-        let ds = &self.ds;
+    pub fn build(&self, global_row: usize, rng: &mut Rng) -> Result<Sample> {
+        let (ds, row) = self.part(global_row);
         let (ep_pos, t) = ds.locate(row)?;
         let ep = &ds.episodes()[ep_pos];
         let idx = sample_indices(t, ep.length, &self.spec);
@@ -268,7 +313,7 @@ impl SampleBuilder {
             future,
             tokens,
             episode: ep.episode_index,
-            frame: row,
+            frame: global_row,
             task: ds.task_index(row),
         })
     }

@@ -17,7 +17,6 @@ use pearl_nn::store::ParamStore;
 use serde::{Deserialize, Serialize};
 
 use crate::config::PearlConfig;
-use crate::params::trainable_sft;
 use crate::policy::PearlPolicy;
 
 pub const CONFIG_FILE: &str = "config.json";
@@ -64,13 +63,14 @@ pub fn save(
     save_weights(dir, cfg, &store.trainable_tensors(), manifest)
 }
 
-/// The policy's own weights in `store` (every name [`trainable_sft`] selects, whether the store
+/// The policy's own weights in `store` (every name [`crate::params::sft_rule`] selects, whether the store
 /// holds it as a trainable `Var` or a frozen tensor): what `model.safetensors` must contain.
 /// CRG-PRL trains only RefineNet and FutureEncoder but writes all of them, so its checkpoint
 /// loads like a supervised one.
-pub fn policy_weights(store: &ParamStore) -> HashMap<String, Tensor> {
+pub fn policy_weights(store: &ParamStore, cfg: &PearlConfig) -> HashMap<String, Tensor> {
+    let rule = crate::params::sft_rule(cfg);
     let mut all = store.trainable_tensors();
-    all.extend(store.frozen().into_iter().filter(|(n, _)| trainable_sft(n)));
+    all.extend(store.frozen().into_iter().filter(|(n, _)| rule(n)));
     all
 }
 
@@ -208,7 +208,7 @@ pub fn load(
     store.load_safetensors(&weights, "", dev)?;
     let policy = PearlPolicy::new(&cfg, store.vb(dtype, dev))?;
     let src = weights.display().to_string();
-    store.require_loaded(trainable_sft, &src)?;
+    store.require_loaded(crate::params::sft_rule(&cfg), &src)?;
     if manifest.frozen.world_model.is_some() {
         store.require_loaded(
             |n| n.starts_with("world_model."),

@@ -26,6 +26,11 @@ pub struct TrainingConfig {
     pub lambda_dct: f64,
     pub dct_freq_split: f64,
     pub lambda_align: f64,
+    /// Train every backbone weight in SFT instead of LoRA over a frozen base. The paper freezes
+    /// a *pretrained* OpenVLA-7B (false); the small preset has no pretrained backbone, and
+    /// freezing a random one is a different design, so it trains it (a documented deviation).
+    #[serde(default)]
+    pub train_backbone: bool,
 }
 
 impl TrainingConfig {
@@ -42,6 +47,7 @@ impl TrainingConfig {
             lambda_dct: 0.1,
             dct_freq_split: 0.125,
             lambda_align: 1.0,
+            train_backbone: false,
         }
     }
 }
@@ -127,7 +133,10 @@ impl PearlConfig {
                 heads: 4,
                 mlp_ratio: 4,
             },
-            training: TrainingConfig::paper(),
+            training: TrainingConfig {
+                train_backbone: true,
+                ..TrainingConfig::paper()
+            },
         }
     }
 

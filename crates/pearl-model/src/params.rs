@@ -19,6 +19,21 @@ pub fn trainable_sft(name: &str) -> bool {
     name.contains(".lora_") || PEARL_MODULES.iter().any(|p| name.starts_with(p))
 }
 
+/// Weight-name prefixes of the Prismatic backbone (vision towers, projector, LLaMA).
+pub const BACKBONE_MODULES: [&str; 3] = ["vision_backbone.", "projector.", "language_model."];
+
+pub fn is_backbone(name: &str) -> bool {
+    BACKBONE_MODULES.iter().any(|p| name.starts_with(p))
+}
+
+/// The supervised rule of a config: [`trainable_sft`], plus every backbone weight when
+/// `training.train_backbone` is set (the small preset, which has no pretrained backbone).
+/// These are also the weights a policy checkpoint holds.
+pub fn sft_rule(cfg: &crate::PearlConfig) -> impl Fn(&str) -> bool + Send + Sync + Clone + 'static {
+    let full = cfg.training.train_backbone;
+    move |n: &str| trainable_sft(n) || (full && is_backbone(n))
+}
+
 /// CRG-PRL (App. B.1, Table 7): only RefineNet and FutureEncoder are updated.
 pub fn trainable_rl(name: &str) -> bool {
     name.starts_with("refine_net.") || name.starts_with("future_encoder.")

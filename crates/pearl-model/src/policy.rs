@@ -188,6 +188,30 @@ impl PearlPolicy {
         Ok(PolicyOutput { actions, trace })
     }
 
+    /// Plan sensitivity of round 0 (`refine::diagnostics`): per row, the imagined future with
+    /// the next row's plan (anchor kept) against the one with the next row's anchor (plan kept),
+    /// from `z_0` with its plan noise and one rollout template, as in the forward.
+    pub fn plan_sensitivity(
+        &self,
+        input: &PolicyInput,
+        rng: &mut Rng,
+    ) -> Result<crate::refine::diagnostics::PlanSensitivity> {
+        let (z_vis, z_tilde0) = self.encode(input, false)?;
+        let eps = rng.randn(z_tilde0.shape(), z_tilde0.dtype(), z_tilde0.device())?;
+        let z_0 = self.refine.schedule.init_plan(&z_tilde0, &eps)?;
+        let b = z_vis.dim(0)?;
+        let noise = self.rollout_noise(b, rng, z_vis.dtype())?;
+        crate::refine::diagnostics::plan_sensitivity(
+            &self.refine,
+            self.world_model.as_ref(),
+            &z_vis,
+            &z_0,
+            0,
+            &crate::refine::diagnostics::cyclic_donors(b),
+            &noise,
+        )
+    }
+
     /// A rollout-noise template for `batch` rows.
     pub fn rollout_noise(&self, batch: usize, rng: &mut Rng, dtype: DType) -> Result<RolloutNoise> {
         self.world_model.rollout_noise(batch, rng)?.to_dtype(dtype)

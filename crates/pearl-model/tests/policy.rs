@@ -198,6 +198,7 @@ fn sft_like_loss(
     cfg: &PearlConfig,
     seed: u64,
     dtype: DType,
+    align_weight: f64,
 ) -> candle_core::Result<Tensor> {
     let dev = Device::Cpu;
     let mut rng = Rng::new(seed);
@@ -228,7 +229,7 @@ fn sft_like_loss(
     for q in out.trace.queries() {
         align = (align + (&q - &q_star)?.sqr()?.mean_all()?)?;
     }
-    mse + (align / out.trace.rounds.len() as f64)?
+    mse + (align * (align_weight / out.trace.rounds.len() as f64))?
 }
 
 #[test]
@@ -236,7 +237,7 @@ fn every_trainable_parameter_gets_a_gradient() -> anyhow::Result<()> {
     let cfg = tiny_cfg();
     let (store, policy) = build(&cfg, 0, DType::F32)?;
     perturb_zero_init(&store, 2)?;
-    let loss = sft_like_loss(&policy, &cfg, 11, DType::F32)?;
+    let loss = sft_like_loss(&policy, &cfg, 11, DType::F32, 1.0)?;
     let vars = store.vars();
     assert!(vars.len() > 100, "{} trainable tensors", vars.len());
     let dead = dead_gradients(&loss, &vars)?;
@@ -258,7 +259,7 @@ fn gradients_match_finite_differences() -> anyhow::Result<()> {
     let cfg = tiny_cfg();
     let (store, policy) = build(&cfg, 0, DType::F64)?;
     perturb_zero_init(&store, 2)?;
-    let loss = || sft_like_loss(&policy, &cfg, 11, DType::F64);
+    let loss = || sft_like_loss(&policy, &cfg, 11, DType::F64, 1.0);
     let vars = store.vars();
     // One tensor from each stage of the data flow, including ones whose gradient only arrives
     // through the frozen world model (the projectors and the composer's beta).
@@ -283,6 +284,32 @@ fn gradients_match_finite_differences() -> anyhow::Result<()> {
         assert!(
             c.analytic.iter().any(|g| *g != 0.0),
             "{name}: zero gradient"
+        );
+    }
+    Ok(())
+}
+
+/// With the teacher-alignment weight at 0, the plan projector and the composer still learn: the
+/// action loss reaches them only through the frozen world model's rollout
+/// (z_k -> q_k -> o_k -> s_k -> delta_k -> z_K -> actions), and that gradient matches finite
+/// differences.
+#[test]
+fn plan_projector_learns_from_the_action_loss_alone() -> anyhow::Result<()> {
+    let cfg = tiny_cfg();
+    let (store, policy) = build(&cfg, 0, DType::F64)?;
+    perturb_zero_init(&store, 2)?;
+    let loss = || sft_like_loss(&policy, &cfg, 11, DType::F64, 0.0);
+    let vars = store.vars();
+    for name in ["plan_projector.attn.v_proj.weight", "composer.beta"] {
+        let (_, var) = vars
+            .iter()
+            .find(|(n, _)| n == name)
+            .ok_or_else(|| anyhow::anyhow!("no var {name}"))?;
+        let c = check_var(name, var, 3, 1e-5, &loss)?;
+        assert!(c.max_rel_err < 1e-3, "{name}: {c:?}");
+        assert!(
+            c.analytic.iter().any(|g| g.abs() > 1e-12),
+            "{name}: no gradient from the action loss"
         );
     }
     Ok(())

@@ -9,6 +9,7 @@ pub mod metrics;
 pub mod plot;
 pub mod progress;
 pub mod stages;
+pub mod wm_eval;
 
 pub use pearl_nn::optim::{
     clip_coef, clip_grad_norm, grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup,

@@ -83,14 +83,16 @@ fn args(data: &Path, out: &Path, steps: u64) -> StageArgs {
 
 /// Runs SFT and returns (frozen tensors before, frozen tensors after, trainable before).
 type Snap = HashMap<String, Tensor>;
+/// SFT with LoRA over a frozen base (the paper's adaptation).
 fn run_sft(a: &StageArgs) -> anyhow::Result<(Snap, Snap)> {
-    run_sft_in(a, DType::F32)
+    run_sft_in(a, DType::F32, false)
 }
 
-fn run_sft_in(a: &StageArgs, dtype: DType) -> anyhow::Result<(Snap, Snap)> {
+fn run_sft_in(a: &StageArgs, dtype: DType, train_backbone: bool) -> anyhow::Result<(Snap, Snap)> {
     let data = setup(a, &a.out)?;
     let mut cfg = data.cfg.clone();
     cfg.refine.k = 2;
+    cfg.training.train_backbone = train_backbone;
     let stage = SftStage::new(
         &cfg,
         None,
@@ -198,6 +200,139 @@ fn sft_resume_is_exact_and_only_trainable_weights_move() -> anyhow::Result<()> {
         "dims come from the dataset"
     );
     assert_eq!(loaded.manifest.step, 4);
+    Ok(())
+}
+
+/// The small preset's default: the whole backbone trains (no pretrained small backbone), the
+/// world model stays frozen, the checkpoint holds the backbone and loads back; the refinement
+/// diagnostics are logged per round.
+#[test]
+fn sft_with_the_full_backbone_trains_and_saves_it() -> anyhow::Result<()> {
+    let (tmp, data) = fresh_dataset()?;
+    let run = tmp.path().join("full_backbone");
+    let a = args(&data, &run, 2);
+    let (frozen_before, frozen_after) = run_sft_in(&a, DType::F32, true)?;
+    assert!(frozen_before
+        .keys()
+        .all(|k| !pearl_model::params::is_backbone(k)));
+    assert!(frozen_before.keys().any(|k| k.starts_with("world_model.")));
+    assert_eq!(max_diff(&frozen_before, &frozen_after)?, 0.0);
+    let w = weights(&run)?;
+    assert!(w
+        .keys()
+        .any(|k| k.starts_with("language_model.") && !k.contains("lora")));
+    let loaded = pearl_model::checkpoint::load(
+        &checkpoint_dir(&run),
+        None,
+        pearl_model::params::trainable_sft,
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    assert!(loaded.cfg.training.train_backbone);
+    let m = pearl_train::metrics::read_metrics(&run.join("metrics.jsonl"))?;
+    for r in &m {
+        for name in ["beta", "plan_to_anchor", "writeback_rms"] {
+            let l = r
+                .lists
+                .get(name)
+                .ok_or_else(|| anyhow::anyhow!("no {name}"))?;
+            assert_eq!(l.len(), 2, "{name}: one value per round");
+            assert!(l.iter().all(|x| x.is_finite()), "{name}: {l:?}");
+        }
+    }
+    let last = m.last().ok_or_else(|| anyhow::anyhow!("no metrics"))?;
+    let ps = last
+        .get("plan_sensitivity")
+        .ok_or_else(|| anyhow::anyhow!("no plan_sensitivity"))?;
+    assert!(ps.is_finite() && ps >= 0.0, "{ps}");
+    Ok(())
+}
+
+/// `train-wm` over two datasets: rows of the second follow the first's, both contribute
+/// training and held-out rows, and the world model trains on them.
+#[test]
+fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
+    let (tmp, data) = fresh_dataset()?;
+    let other = tmp.path().join("other");
+    write_dataset(&other)?;
+    let mut a = args(&data, &tmp.path().join("vae"), 2);
+    a.extra_datasets = vec![other.clone()];
+    let d = setup(&a, &a.out)?;
+    let n = d.ds.num_frames();
+    assert_eq!(d.extra.len(), 1);
+    assert!(d.train_rows.iter().any(|&r| r >= n) && d.train_rows.iter().any(|&r| r < n));
+    assert!(d.val_rows.iter().any(|&r| r >= n) && d.val_rows.iter().any(|&r| r < n));
+    let b = d.builder(pearl_data::ImageMode::Plain)?;
+    assert_eq!(b.num_rows(), 2 * n);
+    // Row n is the first frame of the second dataset: same content as row 0 here.
+    let s0 = b.build(0, &mut Rng::new(0))?;
+    let sn = b.build(n, &mut Rng::new(0))?;
+    assert_eq!(s0.future, sn.future);
+    assert!(
+        b.build(2 * n, &mut Rng::new(0)).is_err(),
+        "past the last dataset"
+    );
+    let o = |steps| Optimisation {
+        adamw: AdamWConfig {
+            lr: 1e-3,
+            ..AdamWConfig::default()
+        },
+        schedule: LrSchedule::new(1e-3, 1, steps),
+        grad_clip: 1.0,
+        batch_size: 2,
+        groups: vec![],
+    };
+    let vae = pearl_train::stages::vae::VaeStage::new(&d.cfg, 0, &Device::Cpu)?;
+    runner::run(&vae, &d, &a, o(2))?;
+    let stats = pearl_train::stages::vae::calibrate_latent_scale(&vae, &d, &a, 64)?;
+    assert!(stats.std > 0.0 && (stats.latent_scale * stats.std - 1.0 / 3.0).abs() < 1e-9);
+    let mut w = args(&data, &tmp.path().join("wm"), 2);
+    w.extra_datasets = vec![other];
+    let wd = setup(&w, &w.out)?;
+    let wm =
+        pearl_train::stages::world_model::WorldModelStage::new(&wd.cfg, &a.out, 0, &Device::Cpu)?;
+    match &wm.world_model().config().codec {
+        pearl_world_model::CodecConfig::Small(c) => {
+            assert_eq!(
+                c.latent_scale, stats.latent_scale,
+                "codec scale from the VAE run"
+            )
+        }
+        other => anyhow::bail!("unexpected codec {other:?}"),
+    }
+    runner::run(&wm, &wd, &w, o(2))?;
+    assert!(checkpoint_dir(&w.out)
+        .join("world_model.safetensors")
+        .exists());
+
+    // `pearl wm-eval`'s report on the held-out episodes of the fixture.
+    let ec = pearl_train::wm_eval::WmEvalConfig {
+        samples: 6,
+        batch_size: 3,
+        ..Default::default()
+    };
+    let (report, frames) =
+        pearl_train::wm_eval::evaluate(wm.world_model(), &wd, &ec, None, &Device::Cpu)?;
+    let j = serde_json::to_value(&report)?;
+    for key in [
+        "imagined_mse",
+        "vae_recon_mse",
+        "copy_current_mse",
+        "mismatched_future_mse",
+        "mean_frame_mse",
+        "psnr_imagined",
+        "psnr_copy_current",
+        "episodes",
+        "samples",
+        "plan_sensitivity",
+        "denoise_mse",
+    ] {
+        assert!(j.get(key).is_some(), "wm-eval JSON lacks {key}");
+    }
+    assert_eq!(report.samples, frames.real.dim(0)?);
+    assert!(report.imagined_mse.is_finite() && report.imagined_mse > 0.0);
+    assert!(report.copy_current_mse.is_finite() && report.vae_recon_mse.is_finite());
+    assert!(report.plan_sensitivity.is_none(), "no policy given");
     Ok(())
 }
 
@@ -393,7 +528,7 @@ fn rl_step_is_deterministic_given_the_seed() -> anyhow::Result<()> {
 fn bf16_sft_trains_and_its_checkpoint_loads_in_f32() -> anyhow::Result<()> {
     let (tmp, data) = fresh_dataset()?;
     let out = tmp.path().join("bf16");
-    let (before, after) = run_sft_in(&args(&data, &out, 2), DType::BF16)?;
+    let (before, after) = run_sft_in(&args(&data, &out, 2), DType::BF16, false)?;
     assert_eq!(max_diff_any(&before, &after)?, 0.0, "frozen weights moved");
     let m = pearl_train::metrics::read_metrics(&out.join("metrics.jsonl"))?;
     assert!(m.iter().all(|r| r.get("loss").is_some_and(f64::is_finite)));

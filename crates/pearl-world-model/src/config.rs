@@ -136,7 +136,10 @@ impl UwmConfig {
         }
     }
 
-    /// CPU preset: 64 px, 4 x 8 x 8 latents, DiT depth 2 / width 128.
+    /// CPU preset: 64 px, 4 x 16 x 16 latents (a 4x VAE, so the codec's reconstruction error
+    /// stays below the frame-to-frame change it must resolve), 16 patch tokens per view, DiT
+    /// depth 2 / width 128. Trained video-only, so the action-free rollout feeds the action
+    /// channel at the timestep it was trained at (`T - 1 = 99`, `rollout_action_t`).
     pub fn small(action_dim: usize) -> Self {
         Self {
             num_views: 2,
@@ -152,7 +155,7 @@ impl UwmConfig {
             qkv_bias: true,
             num_registers: 4,
             ddim: DdimConfig::uwm(),
-            rollout_action_t: 90,
+            rollout_action_t: 99,
             adaln_zero_init: false,
             obs_encoder: ObsEncoderConfig {
                 image_size: 64,
@@ -166,8 +169,9 @@ impl UwmConfig {
             codec: CodecConfig::Small(SmallVaeConfig {
                 image_size: 64,
                 latent_channels: 4,
-                widths: vec![32, 64, 64, 64],
+                widths: vec![32, 64, 64],
                 groups: 8,
+                // Replaced by `train-vae`'s measurement (1 / (3 std) of the trained latents).
                 latent_scale: 1.0,
                 beta_kl: 1e-3,
             }),
@@ -333,9 +337,9 @@ mod tests {
         let s = UwmConfig::small(4);
         s.validate().unwrap();
         assert_eq!(s.cond_dim(), 256);
-        assert_eq!(s.latent_shape(), [2, 4, 2, 8, 8]);
-        assert_eq!(s.num_patch_tokens(), 8);
-        assert_eq!(s.seq_len(), 4 + 8 + 4);
+        assert_eq!(s.latent_shape(), [2, 4, 2, 16, 16]);
+        assert_eq!(s.num_patch_tokens(), 32);
+        assert_eq!(s.seq_len(), 4 + 32 + 4);
         let j = serde_json::to_string(&s).unwrap();
         assert_eq!(UwmConfig::from_json(&j).unwrap(), s);
         let mut bad = s.clone();

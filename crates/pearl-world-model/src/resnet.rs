@@ -8,7 +8,8 @@
 //! pooling with kernel != stride has no backward).
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{Conv2d, Conv2dConfig, GroupNorm, VarBuilder};
+use candle_nn::{GroupNorm, VarBuilder};
+use pearl_nn::conv::Conv2d;
 use pearl_nn::linear::Linear;
 
 use crate::config::ObsEncoderConfig;
@@ -30,12 +31,7 @@ fn conv(
     pad: usize,
     vb: VarBuilder,
 ) -> Result<Conv2d> {
-    let cfg = Conv2dConfig {
-        padding: pad,
-        stride,
-        ..Default::default()
-    };
-    candle_nn::conv2d_no_bias(cin, cout, k, cfg, vb)
+    Conv2d::new(cin, cout, k, stride, pad, false, vb)
 }
 
 #[derive(Clone, Debug)]

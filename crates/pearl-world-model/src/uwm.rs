@@ -336,6 +336,39 @@ impl<C: LatentCodec> Uwm<C> {
         Ok((dynamics, action))
     }
 
+    /// The observation rollout started part-way: `x_t = add_noise(x0, noise.obs, t_start)`, then
+    /// the DDIM steps `t_start, t_start - 10, ..., 0` with the action channel as in
+    /// [`LatentWorldModel::imagine`]. With the real future latent as `x0` a trained model must
+    /// return something close to it: this separates a sampler bug from an under-trained model.
+    /// `t_start` must be one of the scheduler's inference timesteps.
+    pub fn denoise_from(
+        &self,
+        cond: &Tensor,
+        x0: &Tensor,
+        t_start: usize,
+        noise: &RolloutNoise,
+    ) -> Result<Tensor> {
+        let b = self.check_cond(cond)?;
+        if !self.ddim.timesteps().contains(&t_start) {
+            candle_core::bail!(
+                "t_start {t_start} is not an inference timestep {:?}",
+                self.ddim.timesteps()
+            );
+        }
+        let cond = cond.to_dtype(self.dtype)?;
+        let action = noise.action.to_device(&self.device)?.to_dtype(self.dtype)?;
+        let action_tok = self.net.embed_action(&action)?;
+        let eps0 = noise.obs.to_device(&self.device)?.to_dtype(self.dtype)?;
+        let mut x = self
+            .ddim
+            .add_noise(&x0.to_dtype(self.dtype)?, &eps0, &vec![t_start; b])?;
+        for &t in self.ddim.timesteps().iter().filter(|&&t| t <= t_start) {
+            let eps = self.predict_obs_eps(&cond, &action_tok, &x, noise.action_t, t, false)?;
+            x = self.ddim.step(&eps, t, &x)?;
+        }
+        Ok(x)
+    }
+
     /// Draw the noise of one video-only training step: per-sample timesteps in `0..T`,
     /// observation noise and action noise.
     pub fn draw_video_noise(

@@ -16,6 +16,7 @@ use candle_transformers::models::stable_diffusion::unet_2d_blocks::{
     DownEncoderBlock2D, DownEncoderBlock2DConfig, UNetMidBlock2D, UNetMidBlock2DConfig,
 };
 use candle_transformers::models::stable_diffusion::vae::{AutoEncoderKL, AutoEncoderKLConfig};
+use pearl_nn::conv::Conv2d as SmallConv;
 use pearl_nn::rng::Rng;
 
 use crate::config::SmallVaeConfig;
@@ -204,53 +205,45 @@ pub struct VaeLoss {
 #[derive(Clone, Debug)]
 pub struct SmallVae {
     cfg: SmallVaeConfig,
-    enc_in: Conv2d,
-    enc_down: Vec<(GroupNorm, Conv2d)>,
+    enc_in: SmallConv,
+    enc_down: Vec<(GroupNorm, SmallConv)>,
     enc_norm: GroupNorm,
-    enc_out: Conv2d,
-    dec_in: Conv2d,
-    dec_up: Vec<(GroupNorm, Conv2d)>,
+    enc_out: SmallConv,
+    dec_in: SmallConv,
+    dec_up: Vec<(GroupNorm, SmallConv)>,
     dec_norm: GroupNorm,
-    dec_out: Conv2d,
+    dec_out: SmallConv,
 }
 
 impl SmallVae {
     pub fn new(cfg: &SmallVaeConfig, vb: VarBuilder) -> Result<Self> {
         let w = &cfg.widths;
         let g = cfg.groups;
-        let p1 = Conv2dConfig {
-            padding: 1,
-            ..Default::default()
-        };
-        let s2 = Conv2dConfig {
-            padding: 1,
-            stride: 2,
-            ..Default::default()
-        };
+        let conv = |cin, cout, stride, vb| SmallConv::new(cin, cout, 3, stride, 1, true, vb);
         let (ve, vd) = (vb.pp("encoder"), vb.pp("decoder"));
-        let enc_in = candle_nn::conv2d(3, w[0], 3, p1, ve.pp("conv_in"))?;
+        let enc_in = conv(3, w[0], 1, ve.pp("conv_in"))?;
         let mut enc_down = vec![];
         for i in 1..w.len() {
             let v = ve.pp("down").pp((i - 1).to_string());
             enc_down.push((
                 candle_nn::group_norm(g, w[i - 1], 1e-6, v.pp("norm"))?,
-                candle_nn::conv2d(w[i - 1], w[i], 3, s2, v.pp("conv"))?,
+                conv(w[i - 1], w[i], 2, v.pp("conv"))?,
             ));
         }
         let last = w[w.len() - 1];
         let enc_norm = candle_nn::group_norm(g, last, 1e-6, ve.pp("norm_out"))?;
-        let enc_out = candle_nn::conv2d(last, 2 * cfg.latent_channels, 3, p1, ve.pp("conv_out"))?;
-        let dec_in = candle_nn::conv2d(cfg.latent_channels, last, 3, p1, vd.pp("conv_in"))?;
+        let enc_out = conv(last, 2 * cfg.latent_channels, 1, ve.pp("conv_out"))?;
+        let dec_in = conv(cfg.latent_channels, last, 1, vd.pp("conv_in"))?;
         let mut dec_up = vec![];
         for (k, i) in (1..w.len()).rev().enumerate() {
             let v = vd.pp("up").pp(k.to_string());
             dec_up.push((
                 candle_nn::group_norm(g, w[i], 1e-6, v.pp("norm"))?,
-                candle_nn::conv2d(w[i], w[i - 1], 3, p1, v.pp("conv"))?,
+                conv(w[i], w[i - 1], 1, v.pp("conv"))?,
             ));
         }
         let dec_norm = candle_nn::group_norm(g, w[0], 1e-6, vd.pp("norm_out"))?;
-        let dec_out = candle_nn::conv2d(w[0], 3, 3, p1, vd.pp("conv_out"))?;
+        let dec_out = conv(w[0], 3, 1, vd.pp("conv_out"))?;
         Ok(Self {
             cfg: cfg.clone(),
             enc_in,

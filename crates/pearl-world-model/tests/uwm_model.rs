@@ -43,7 +43,7 @@ fn rollout_is_deterministic_for_a_fixed_template_and_seed() -> anyhow::Result<()
     let cond = Rng::new(1).randn((3, cfg.cond_dim()), DType::F32, &Device::Cpu)?;
     let noise = RolloutNoise::draw(3, &cfg, &mut Rng::new(5))?;
     let a = m.imagine(&cond, &noise, false)?;
-    assert_eq!(a.dims(), &[3, 2, 4, 2, 8, 8]);
+    assert_eq!(a.dims(), &[3, 2, 4, 2, 16, 16]);
     // Same weights seed, same template: bit-identical (also between train and eval paths).
     let b = m2.imagine(
         &cond,
@@ -102,7 +102,7 @@ fn condition_gradient_matches_finite_differences_f64() -> anyhow::Result<()> {
     let cond =
         Var::from_tensor(&Rng::new(8).randn((1, cfg.cond_dim()), DType::F64, &Device::Cpu)?)?;
     let noise = RolloutNoise::draw(1, &cfg, &mut Rng::new(9))?.to_dtype(DType::F64)?;
-    let w = Rng::new(10).randn(vec![1, 2, 4, 2, 8, 8], DType::F64, &Device::Cpu)?;
+    let w = Rng::new(10).randn(vec![1, 2, 4, 2, 16, 16], DType::F64, &Device::Cpu)?;
     let loss = || {
         m.imagine(cond.as_tensor(), &noise, true)?
             .mul(&w)?
@@ -122,7 +122,7 @@ fn video_only_loss_is_finite_and_trains_the_dit() -> anyhow::Result<()> {
     let mut rng = Rng::new(1);
     let b = 4;
     let cond = rng.randn((b, cfg.cond_dim()), DType::F32, &Device::Cpu)?;
-    let target = (rng.randn(vec![b, 2, 4, 2, 8, 8], DType::F32, &Device::Cpu)? * 0.5)?;
+    let target = (rng.randn(vec![b, 2, 4, 2, 16, 16], DType::F32, &Device::Cpu)? * 0.5)?;
     let (t, on, an) = m.draw_video_noise(b, &mut rng)?;
     assert!(t.iter().all(|&x| x < 100));
     let vars: Vec<Var> = store.vars().into_iter().map(|(_, v)| v).collect();
@@ -234,8 +234,55 @@ fn condition_window_decode_and_autoregressive_reconditioning() -> anyhow::Result
         .all(|x| x.is_finite()));
     // Encoding frames gives latents of the rollout's shape.
     let z = m.encode_frames(&obs)?;
-    assert_eq!(z.dims(), &[2, 2, 4, 2, 8, 8]);
-    assert_eq!(m.num_patch_tokens(), 8);
+    assert_eq!(z.dims(), &[2, 2, 4, 2, 16, 16]);
+    assert_eq!(m.num_patch_tokens(), 32);
     assert_eq!(m.patch_dim(), 128);
+    Ok(())
+}
+
+/// The sampler sanity check of `pearl wm-eval`: a model trained (video-only objective) on one
+/// future latent, started by `denoise_from` from that latent noised to t = 50, must land close
+/// to it, much closer than the same model before training does. A sampler bug (wrong alphas,
+/// timestep order, clipping) fails this even for a well-trained model.
+#[test]
+fn denoise_from_a_noised_real_future_returns_it_after_training() -> anyhow::Result<()> {
+    let cfg = tiny();
+    let dev = Device::Cpu;
+    let store = ParamStore::new(3, |n| n.starts_with("noise_pred_net."));
+    let m = Uwm::small(&cfg, store.vb(DType::F32, &dev))?;
+    let mut rng = Rng::new(9);
+    let cond = rng.randn((1, cfg.cond_dim()), DType::F32, &dev)?;
+    let [v, c, f, h, w] = cfg.latent_shape();
+    let x0 = (rng.randn(vec![1, v, c, f, h, w], DType::F32, &dev)? * 0.3)?;
+    let noise = RolloutNoise::draw(1, &cfg, &mut Rng::new(4))?;
+    let err = |m: &Uwm<SmallVae>| -> anyhow::Result<f64> {
+        let d = m.denoise_from(&cond, &x0, 50, &noise)?;
+        Ok((d - &x0)?.sqr()?.mean_all()?.to_scalar::<f32>()? as f64)
+    };
+    let before = err(&m)?;
+    let mut opt = pearl_nn::optim::AdamW::new(
+        store.vars(),
+        pearl_nn::optim::AdamWConfig {
+            lr: 3e-3,
+            weight_decay: 0.0,
+            ..Default::default()
+        },
+    )?;
+    for _ in 0..150 {
+        let (t, on, an) = m.draw_video_noise(4, &mut rng)?;
+        let cond4 = cond.repeat((4, 1))?;
+        let x04 = x0.repeat((4, 1, 1, 1, 1, 1))?;
+        let loss = m.loss_video_only(&cond4, &x04, &t, &on, &an, true)?;
+        opt.step(&loss.backward()?)?;
+    }
+    let after = err(&m)?;
+    assert!(
+        after < 0.25 * before && after < 0.02,
+        "before {before}, after {after}"
+    );
+    assert!(
+        m.denoise_from(&cond, &x0, 55, &noise).is_err(),
+        "not an inference timestep"
+    );
     Ok(())
 }

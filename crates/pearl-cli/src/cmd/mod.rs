@@ -8,3 +8,4 @@ pub mod rl;
 pub mod serve;
 pub mod train;
 pub mod train_reward;
+pub mod wm_eval;

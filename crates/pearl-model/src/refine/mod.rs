@@ -9,6 +9,7 @@
 //! - [`rollout`]: the loop itself and its per-round trace.
 
 pub mod composer;
+pub mod diagnostics;
 pub mod future_encoder;
 pub mod refine_net;
 pub mod rollout;
@@ -44,6 +45,28 @@ pub struct RefineConfig {
     pub modulation_init_std: f64,
     /// Stop gradients at the world model output (the paper lets them flow into q_k).
     pub detach_world_model: bool,
+    /// What RefineNet cross-attends to (Sec. 3.3: the future summary s_k). Configs written
+    /// before this field existed used `[s_k, z_vis]`, so that is what a missing field reads as.
+    #[serde(default = "RefineMemory::legacy")]
+    pub memory: RefineMemory,
+}
+
+/// RefineNet's cross-attention memory.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RefineMemory {
+    /// The future summary tokens s_k only (paper Sec. 3.3, App. A: "gated cross-attention to
+    /// the future summary"): the residual can only see the scene through the imagined future.
+    Future,
+    /// `[s_k, z_vis]`: the read-only grounding tokens too (an ablation; lets the residual
+    /// bypass the future).
+    FutureAndVisual,
+}
+
+impl RefineMemory {
+    fn legacy() -> Self {
+        RefineMemory::FutureAndVisual
+    }
 }
 
 impl RefineConfig {
@@ -63,6 +86,7 @@ impl RefineConfig {
             future_summary_tokens: 8,
             modulation_init_std: 1e-3,
             detach_world_model: false,
+            memory: RefineMemory::Future,
         }
     }
 

@@ -11,6 +11,7 @@ use pearl_nn::linear::Linear;
 use pearl_nn::norm::LayerNorm;
 
 use super::future_encoder::FutureSummary;
+use super::RefineMemory;
 use crate::blocks::{AdaLnBlock, BlockDims};
 
 #[derive(Clone, Debug)]
@@ -19,6 +20,7 @@ pub struct RefineNet {
     norm: LayerNorm,
     out: Linear,
     dim: usize,
+    memory: RefineMemory,
 }
 
 impl RefineNet {
@@ -38,6 +40,7 @@ impl RefineNet {
             norm: LayerNorm::new(cfg.dim, 1e-6, vb.pp("norm"))?,
             out: Linear::zeros(cfg.dim, cfg.dim, true, vb.pp("out_proj"))?,
             dim: cfg.dim,
+            memory: cfg.memory,
         })
     }
 
@@ -51,9 +54,10 @@ impl RefineNet {
         sinusoidal(&vec![t_k as f32; batch], self.dim, 10000.0, dev)
     }
 
-    /// `z_k`: (B, 8, D); `s_k`: the future summary; `z_vis`: (B, 4, D) read-only grounding tokens,
-    /// part of the cross-attention memory so that the residual sees the whole state
-    /// x_k = (z_vis, z_k, o_k, k) of App. B.1; `t_k`: the round's residual timestep.
+    /// `delta_k = RefineNet(z_k, s_k, e_k)` (Sec. 3.3, Eq. (5)). `z_k`: (B, 8, D); `s_k`: the
+    /// future summary, the cross-attention memory; `z_vis`: (B, 4, D) read-only grounding
+    /// tokens, appended to the memory only with `RefineMemory::FutureAndVisual` (ablation);
+    /// `t_k`: the round's residual timestep.
     pub fn forward_t(
         &self,
         z_k: &Tensor,
@@ -67,7 +71,10 @@ impl RefineNet {
             .round_embedding(t_k, b, z_k.device())?
             .to_dtype(z_k.dtype())?;
         let cond = (&s_k.pooled + e_k)?;
-        let memory = Tensor::cat(&[&s_k.tokens, z_vis], 1)?;
+        let memory = match self.memory {
+            RefineMemory::Future => s_k.tokens.clone(),
+            RefineMemory::FutureAndVisual => Tensor::cat(&[&s_k.tokens, z_vis], 1)?,
+        };
         let mut h = z_k.clone();
         for layer in &self.layers {
             h = layer.forward_t(&h, &memory, &cond, train)?;

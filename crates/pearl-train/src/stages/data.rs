@@ -16,7 +16,10 @@ use pearl_model::PearlConfig;
 use super::StageArgs;
 
 pub struct DataSetup {
+    /// The first dataset: it defines the normalisers, statistics and (openvla-7b) tokenizer.
     pub ds: Arc<LeRobotDataset>,
+    /// `StageArgs::extra_datasets`, opened; their rows follow `ds`'s in `train_rows` / `val_rows`.
+    pub extra: Vec<Arc<LeRobotDataset>>,
     pub spec: SampleSpec,
     pub proprio_norm: BoundsQ99,
     pub action_norm: BoundsQ99,
@@ -33,10 +36,17 @@ pub struct DataSetup {
 /// Open the dataset, size the config to it, build (small preset) or load the tokenizer, and
 /// write `dataset_statistics.json` + `tokenizer.json` into `artifacts_dir`.
 pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup> {
-    let ds = Arc::new(
-        LeRobotDataset::open(&args.dataset)
-            .with_context(|| format!("opening dataset {}", args.dataset.display()))?,
-    );
+    let open = |p: &Path| -> anyhow::Result<Arc<LeRobotDataset>> {
+        Ok(Arc::new(LeRobotDataset::open(p).with_context(|| {
+            format!("opening dataset {}", p.display())
+        })?))
+    };
+    let ds = open(&args.dataset)?;
+    let extra = args
+        .extra_datasets
+        .iter()
+        .map(|p| open(p))
+        .collect::<anyhow::Result<Vec<_>>>()?;
     let base = PearlConfig::preset(&args.preset)?;
     let spec = SampleSpec {
         image_size: base.image_size,
@@ -57,7 +67,11 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
     )?;
     let tok_path = artifacts_dir.join(TOKENIZER_FILE);
     let tokenizer = if base.preset == "small" {
-        build_word_level(ds.tasks(), &openvla_prompt("{instruction}"), &tok_path)?;
+        let tasks: Vec<String> = std::iter::once(&ds)
+            .chain(&extra)
+            .flat_map(|d| d.tasks().iter().cloned())
+            .collect();
+        build_word_level(&tasks, &openvla_prompt("{instruction}"), &tok_path)?;
         PromptTokenizer::word_level(&tok_path)?
     } else {
         let src = args.dataset.join(TOKENIZER_FILE);
@@ -80,11 +94,24 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
         .unwrap_or(cfg.backbone.llm.bos_token_id);
     cfg.backbone.llm.bos_token_id = bos_id;
     let pad_id = tokenizer.pad_id();
-    let (train_eps, val_eps) = split_episodes(ds.num_episodes(), args.val_fraction, args.seed);
-    let train_rows = rows_of_episodes(&ds, &train_eps);
-    let val_rows = rows_of_episodes(&ds, &val_eps);
+    let (mut train_rows, mut val_rows, mut offset) = (vec![], vec![], 0);
+    for d in std::iter::once(&ds).chain(&extra) {
+        let (train_eps, val_eps) = split_episodes(d.num_episodes(), args.val_fraction, args.seed);
+        train_rows.extend(
+            rows_of_episodes(d, &train_eps)
+                .into_iter()
+                .map(|r| r + offset),
+        );
+        val_rows.extend(
+            rows_of_episodes(d, &val_eps)
+                .into_iter()
+                .map(|r| r + offset),
+        );
+        offset += d.num_frames();
+    }
     Ok(DataSetup {
         ds,
+        extra,
         spec,
         proprio_norm,
         action_norm,
@@ -106,7 +133,8 @@ impl DataSetup {
             self.action_norm.clone(),
             Some(self.tokenizer.clone()),
             mode,
-        )
+        )?
+        .with_extra_datasets(&self.extra)
     }
 
     /// The training loader positioned at `start_step` (batches are a function of the step, so a

@@ -16,6 +16,9 @@ use std::path::PathBuf;
 pub struct StageArgs {
     pub preset: String,
     pub dataset: PathBuf,
+    /// Further datasets (video sources of `train-vae` / `train-wm`): their rows follow the first
+    /// dataset's, each split into train / validation episodes the same way.
+    pub extra_datasets: Vec<PathBuf>,
     pub steps: u64,
     pub out: PathBuf,
     pub resume: Option<PathBuf>,
@@ -42,6 +45,7 @@ impl StageArgs {
         Self {
             preset: preset.into(),
             dataset,
+            extra_datasets: Vec::new(),
             steps,
             out,
             resume: None,

@@ -53,6 +53,15 @@ pub trait Stage {
     fn loss(&self, batch: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss>;
     /// Validation loss (no gradient needed).
     fn val_loss(&self, batch: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64>;
+    /// Extra named diagnostics on the first validation batch, logged with `val_loss` (e.g. the
+    /// SFT stage's plan sensitivity).
+    fn val_diagnostics(
+        &self,
+        _batch: &BatchTensors,
+        _rng: &mut Rng,
+    ) -> anyhow::Result<Vec<(String, f64)>> {
+        Ok(vec![])
+    }
     /// Write weights and artifacts into the fresh directory `dir`.
     fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()>;
 }
@@ -289,6 +298,7 @@ pub fn run(
                     tot += stage.val_loss(b, &mut step_rng(args.seed ^ 0xa11, i as u64))?;
                 }
                 row.push(("val_loss".into(), tot / val.len() as f64));
+                row.extend(stage.val_diagnostics(&val[0], &mut step_rng(args.seed ^ 0xd1a, 0))?);
             }
             let mut rec = crate::metrics::MetricRecord::new(done);
             rec.values.extend(row);

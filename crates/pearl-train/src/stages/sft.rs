@@ -7,8 +7,9 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Tensor};
 use pearl_data::BatchTensors;
 use pearl_model::checkpoint::{self, FrozenSources, Manifest, STATS_FILE, TOKENIZER_FILE};
-use pearl_model::params::trainable_sft;
+use pearl_model::params::sft_rule;
 use pearl_model::policy::build_world_model;
+use pearl_model::refine::diagnostics::{round_magnitudes, PlanSensitivity, RoundMagnitudes};
 use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
@@ -43,6 +44,22 @@ pub fn loss_weights(cfg: &PearlConfig) -> LossWeights {
 }
 
 /// Rows of prompt ids of a collated batch.
+/// The policy input of a training batch (images, proprio, prompts without BOS) in `dtype`.
+pub fn policy_input(
+    b: &BatchTensors,
+    dtype: DType,
+    bos_id: u32,
+    pad_id: u32,
+) -> anyhow::Result<PolicyInput> {
+    Ok(PolicyInput::from_prompt_rows(
+        b.images.to_dtype(dtype)?,
+        b.proprio.to_dtype(dtype)?,
+        &prompt_rows(b)?,
+        bos_id,
+        pad_id,
+    )?)
+}
+
 pub fn prompt_rows(b: &BatchTensors) -> candle_core::Result<Vec<Vec<u32>>> {
     let ids = b.tokens.to_vec2::<u32>()?;
     let lens = b.token_lens.to_vec1::<u32>()?;
@@ -72,7 +89,7 @@ impl SftStage {
         if !matches!(dtype, DType::F32 | DType::BF16) {
             anyhow::bail!("training precision must be f32 or bf16, got {dtype:?}");
         }
-        let store = ParamStore::new(seed, trainable_sft);
+        let store = ParamStore::new(seed, sft_rule(cfg));
         if let Some(wm) = &world_model {
             store.load_safetensors(wm, "", dev)?;
         }
@@ -108,20 +125,23 @@ impl SftStage {
         &self.policy
     }
 
+    /// Plan sensitivity of round 0 on batch `b` (each row's donor is the next row).
+    pub fn plan_sensitivity(
+        &self,
+        b: &BatchTensors,
+        rng: &mut Rng,
+    ) -> anyhow::Result<PlanSensitivity> {
+        Ok(self.policy.plan_sensitivity(&self.input(b)?, rng)?)
+    }
+
     fn objective(
         &self,
         b: &BatchTensors,
         step: u64,
         rng: &mut Rng,
         train: bool,
-    ) -> anyhow::Result<crate::losses::SftLoss> {
-        let input = PolicyInput::from_prompt_rows(
-            b.images.to_dtype(self.dtype)?,
-            b.proprio.to_dtype(self.dtype)?,
-            &prompt_rows(b)?,
-            self.bos_id,
-            self.pad_id,
-        )?;
+    ) -> anyhow::Result<(crate::losses::SftLoss, RoundMagnitudes)> {
+        let input = self.input(b)?;
         let out = self.policy.forward(
             &input,
             ForwardOptions {
@@ -143,14 +163,22 @@ impl SftStage {
             .iter()
             .map(f32)
             .collect::<candle_core::Result<Vec<_>>>()?;
-        Ok(sft_objective(
+        let loss = sft_objective(
             step,
             &f32(&out.actions)?,
             &b.actions,
             &queries,
             &q_star,
             &self.weights,
-        )?)
+        )?;
+        Ok((
+            loss,
+            round_magnitudes(self.policy.refinement(), &out.trace)?,
+        ))
+    }
+
+    fn input(&self, b: &BatchTensors) -> anyhow::Result<PolicyInput> {
+        policy_input(b, self.dtype, self.bos_id, self.pad_id)
     }
 }
 
@@ -165,7 +193,7 @@ impl Stage for SftStage {
         checkpoint::WEIGHTS_FILE
     }
     fn loss(&self, b: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss> {
-        let l = self.objective(b, step, rng, true)?;
+        let (l, m) = self.objective(b, step, rng, true)?;
         let mut terms: Vec<(String, f64)> = l
             .scalars()?
             .into_iter()
@@ -173,12 +201,35 @@ impl Stage for SftStage {
             .map(|(k, v)| (k.to_string(), v))
             .collect();
         terms.push(("omega".into(), l.omega));
-        Ok(StepLoss::new(l.total, terms))
+        let mut out = StepLoss::new(l.total, terms);
+        out.lists = vec![
+            ("beta".into(), m.beta),
+            ("plan_to_anchor".into(), m.plan_to_anchor),
+            ("writeback_rms".into(), m.writeback_rms),
+        ];
+        Ok(out)
     }
     fn val_loss(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64> {
         // Validation reports the action MSE on held-out episodes (the quantity that matters).
-        let l = self.objective(b, u64::MAX, rng, false)?;
+        let (l, _) = self.objective(b, u64::MAX, rng, false)?;
         Ok(l.mse.to_dtype(DType::F64)?.to_scalar::<f64>()?)
+    }
+    /// `plan_sensitivity` of round 0 on the held-out batch (K > 0 only): see
+    /// `pearl_model::refine::diagnostics`.
+    fn val_diagnostics(
+        &self,
+        b: &BatchTensors,
+        rng: &mut Rng,
+    ) -> anyhow::Result<Vec<(String, f64)>> {
+        if self.cfg.refine.k == 0 || b.images.dim(0)? < 2 {
+            return Ok(vec![]);
+        }
+        let ps = self.plan_sensitivity(b, rng)?;
+        Ok(vec![
+            ("plan_sensitivity".into(), ps.ratio),
+            ("plan_swap_rms".into(), ps.plan_swap_rms),
+            ("anchor_swap_rms".into(), ps.anchor_swap_rms),
+        ])
     }
     fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()> {
         checkpoint::save(

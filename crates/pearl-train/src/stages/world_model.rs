@@ -69,16 +69,17 @@ impl WorldModelStage {
             n.starts_with("world_model.") && !n.starts_with(VAE_PREFIX)
         });
         store.load_safetensors(&stage_file(vae_run, VAE_FILE)?, "", dev)?;
+        // The codec (widths, calibrated latent scale) is the VAE run's, whatever the preset says.
+        let mut cfg = cfg.clone();
+        cfg.world_model.codec = pearl_model::checkpoint::read_config(&checkpoint_dir(vae_run))?
+            .world_model
+            .codec;
         let uwm = Uwm::small(
             &cfg.world_model,
             store.vb(DType::F32, dev).pp("world_model"),
         )?;
         store.require_loaded(|n| n.starts_with(VAE_PREFIX), "the VAE checkpoint")?;
-        Ok(Self {
-            store,
-            uwm,
-            cfg: cfg.clone(),
-        })
+        Ok(Self { store, uwm, cfg })
     }
 
     pub fn world_model(&self) -> &Uwm<SmallVae> {

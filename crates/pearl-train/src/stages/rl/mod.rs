@@ -393,7 +393,7 @@ impl Stage for RlStage {
         checkpoint::save_weights(
             dir,
             &self.cfg,
-            &checkpoint::policy_weights(&self.store),
+            &checkpoint::policy_weights(&self.store, &self.cfg),
             &Manifest::new(step as usize, self.manifest.frozen.clone()),
         )?;
         for f in [STATS_FILE, TOKENIZER_FILE] {

@@ -1,0 +1,255 @@
+//! `pearl wm-eval`: does the small world model imagine the future, and does the policy's plan
+//! steer it?
+//!
+//! On held-out episodes (the same seeded episode split the training stages use), from the real
+//! observation window the world model imagines the future with the policy's rollout
+//! (`imagine`: 10 DDIM steps, action channel at `rollout_action_t`, a seeded template), and the
+//! decoded frames are compared with the real future frames (pixel MSE in [0, 1], all views and
+//! frames). Baselines: the codec's own reconstruction of the real future (`vae_recon_mse`, the
+//! floor), the current frame as the prediction (`copy_current_mse`), the real future of another
+//! held-out sample of the same task (`mismatched_future_mse`) and the mean future frame
+//! (`mean_frame_mse`). `denoise_mse` is the sanity check: DDIM started from the real future
+//! latent noised to `denoise_t` must land near the real future.
+
+use candle_core::{DType, Tensor};
+use pearl_model::PearlPolicy;
+use pearl_nn::rng::Rng;
+use pearl_world_model::{LatentWorldModel, SmallVae, Uwm};
+use serde::Serialize;
+
+use crate::stages::data::DataSetup;
+
+/// What to evaluate.
+#[derive(Clone, Debug)]
+pub struct WmEvalConfig {
+    /// Held-out samples (frames), spread evenly over the held-out rows.
+    pub samples: usize,
+    pub batch_size: usize,
+    pub seed: u64,
+    /// Start of the denoising sanity check (an inference timestep, e.g. 50).
+    pub denoise_t: usize,
+}
+
+impl Default for WmEvalConfig {
+    fn default() -> Self {
+        Self {
+            samples: 64,
+            batch_size: 16,
+            seed: 0,
+            denoise_t: 50,
+        }
+    }
+}
+
+/// The report (`--json` prints it).
+#[derive(Clone, Debug, Serialize)]
+pub struct WmEvalReport {
+    pub episodes: usize,
+    pub samples: usize,
+    pub imagined_mse: f64,
+    pub vae_recon_mse: f64,
+    pub copy_current_mse: f64,
+    /// Over the samples that have a same-task donor from another held-out episode.
+    pub mismatched_future_mse: f64,
+    pub mismatched_samples: usize,
+    pub mean_frame_mse: f64,
+    pub psnr_imagined: f64,
+    pub psnr_copy_current: f64,
+    pub denoise_t: usize,
+    pub denoise_mse: f64,
+    /// Per view (third-person, wrist): imagined / copy-current MSE.
+    pub imagined_mse_per_view: Vec<f64>,
+    pub copy_current_mse_per_view: Vec<f64>,
+    /// `--policy`: RMS change of the imagined latent with another sample's plan, divided by the
+    /// change with another sample's anchor (`pearl_model::refine::diagnostics`).
+    pub plan_sensitivity: Option<f64>,
+    pub plan_swap_rms: Option<f64>,
+    pub anchor_swap_rms: Option<f64>,
+}
+
+/// Held-out frames, their real and imagined futures (for the figure).
+pub struct WmEvalFrames {
+    /// (B, V, F, 3, S, S)
+    pub real: Tensor,
+    pub imagined: Tensor,
+}
+
+pub fn psnr(mse: f64) -> f64 {
+    10.0 * (1.0 / mse.max(1e-12)).log10()
+}
+
+/// Sum of squared errors per (sample, view) of two (B, V, F, 3, S, S) tensors, and the number
+/// of elements per (sample, view).
+fn sq_err(a: &Tensor, b: &Tensor) -> anyhow::Result<(Vec<Vec<f64>>, usize)> {
+    let (n, v) = (a.dim(0)?, a.dim(1)?);
+    let per = a.elem_count() / (n * v);
+    let e = (a.to_dtype(DType::F32)? - b.to_dtype(DType::F32)?)?
+        .sqr()?
+        .reshape((n, v, per))?
+        .sum(2)?
+        .to_dtype(DType::F64)?
+        .to_vec2::<f64>()?;
+    Ok((e, per))
+}
+
+#[derive(Default)]
+struct Acc {
+    per_view: Vec<f64>,
+    count: usize,
+    elems: usize,
+}
+
+impl Acc {
+    fn add(&mut self, e: &[Vec<f64>], per: usize, rows: impl Iterator<Item = usize>) {
+        for r in rows {
+            if self.per_view.is_empty() {
+                self.per_view = vec![0.0; e[r].len()];
+            }
+            for (v, x) in e[r].iter().enumerate() {
+                self.per_view[v] += x;
+            }
+            self.count += 1;
+        }
+        self.elems = per;
+    }
+    fn mse(&self) -> f64 {
+        self.per_view.iter().sum::<f64>()
+            / (self.count * self.elems * self.per_view.len()).max(1) as f64
+    }
+    fn mse_per_view(&self) -> Vec<f64> {
+        self.per_view
+            .iter()
+            .map(|s| s / (self.count * self.elems).max(1) as f64)
+            .collect()
+    }
+}
+
+/// Evaluate `uwm` on the held-out rows of `data`; with `policy`, also its plan sensitivity.
+pub fn evaluate(
+    uwm: &Uwm<SmallVae>,
+    data: &DataSetup,
+    cfg: &WmEvalConfig,
+    policy: Option<&PearlPolicy>,
+    dev: &candle_core::Device,
+) -> anyhow::Result<(WmEvalReport, WmEvalFrames)> {
+    let rows = &data.val_rows;
+    if rows.is_empty() {
+        anyhow::bail!("the dataset has no held-out episodes to evaluate on (too few episodes?)");
+    }
+    let n = cfg.samples.clamp(1, rows.len());
+    let stride = rows.len() as f64 / n as f64;
+    let picked: Vec<usize> = (0..n).map(|i| rows[(i as f64 * stride) as usize]).collect();
+    let builder = data.builder(pearl_data::ImageMode::Eval)?;
+    let wcfg = uwm.config();
+    let (views, frames) = (wcfg.num_views, wcfg.num_frames);
+    let mut real_all = vec![];
+    let mut imagined_all = vec![];
+    let (mut img, mut rec, mut copy, mut den) = (
+        Acc::default(),
+        Acc::default(),
+        Acc::default(),
+        Acc::default(),
+    );
+    let mut tasks = vec![];
+    let mut episodes = vec![];
+    let mut ps = (0.0, 0.0, 0usize);
+    let mut bar = crate::progress::TrainProgress::new(picked.len() as u64, 0);
+    let mut done = 0u64;
+    for (bi, chunk) in picked.chunks(cfg.batch_size.max(2)).enumerate() {
+        let batch = pearl_data::loader::build_batch(&builder, bi as u64, chunk, cfg.seed)?;
+        tasks.extend(batch.tasks.iter().map(|&t| t as usize));
+        episodes.extend(batch.episodes.iter().map(|&e| e as usize));
+        let b = batch.to_tensors(dev)?;
+        let bsz = chunk.len();
+        let cond = uwm.encode_condition(&b.teacher, false)?;
+        let mut rng = Rng::derive(cfg.seed, &format!("wm-eval/{bi}"));
+        let noise = uwm.rollout_noise(bsz, &mut rng)?;
+        let imagined = uwm.decode_frames(&uwm.imagine(&cond, &noise, false)?)?;
+        let future_lat = uwm.encode_frames(&b.future)?;
+        let recon = uwm.decode_frames(&future_lat)?;
+        let denoised =
+            uwm.decode_frames(&uwm.denoise_from(&cond, &future_lat, cfg.denoise_t, &noise)?)?;
+        // The current frame (last of the teacher window) of each view, repeated F times.
+        let s = b.teacher.dim(3)?;
+        let teacher = b.teacher.reshape((bsz, views, frames, 3, s, s))?;
+        let current = teacher
+            .narrow(2, frames - 1, 1)?
+            .repeat((1, 1, frames, 1, 1, 1))?;
+        for (acc, pred) in [
+            (&mut img, &imagined),
+            (&mut rec, &recon),
+            (&mut copy, &current),
+            (&mut den, &denoised),
+        ] {
+            let (e, per) = sq_err(pred, &b.future)?;
+            acc.add(&e, per, 0..bsz);
+        }
+        if let Some(p) = policy {
+            let input = crate::stages::sft::policy_input(&b, DType::F32, data.bos_id, data.pad_id)?;
+            let s = p.plan_sensitivity(&input, &mut rng)?;
+            ps.0 += s.plan_swap_rms * bsz as f64;
+            ps.1 += s.anchor_swap_rms * bsz as f64;
+            ps.2 += bsz;
+        }
+        real_all.push(b.future.to_dtype(DType::F32)?);
+        imagined_all.push(imagined.to_dtype(DType::F32)?);
+        done += bsz as u64;
+        bar.update(done, img.mse(), bsz);
+    }
+    bar.finish();
+    let real = Tensor::cat(&real_all, 0)?;
+    let imagined = Tensor::cat(&imagined_all, 0)?;
+    // Mean future frame over the held-out samples, per (view, frame).
+    let mean = real
+        .mean_keepdim(0)?
+        .broadcast_as(real.shape())?
+        .contiguous()?;
+    let mut meanf = Acc::default();
+    let (e, per) = sq_err(&mean, &real)?;
+    meanf.add(&e, per, 0..real.dim(0)?);
+    // Same task, another held-out episode: the first such sample after i (cyclically).
+    let mut donors = vec![];
+    for i in 0..tasks.len() {
+        let j = (1..tasks.len())
+            .map(|d| (i + d) % tasks.len())
+            .find(|&j| tasks[j] == tasks[i] && episodes[j] != episodes[i]);
+        if let Some(j) = j {
+            donors.push((i as u32, j as u32));
+        }
+    }
+    let mut mism = Acc::default();
+    if !donors.is_empty() {
+        let dev = real.device();
+        let a = Tensor::new(donors.iter().map(|d| d.0).collect::<Vec<_>>(), dev)?;
+        let c = Tensor::new(donors.iter().map(|d| d.1).collect::<Vec<_>>(), dev)?;
+        let (e, per) = sq_err(&real.index_select(&c, 0)?, &real.index_select(&a, 0)?)?;
+        mism.add(&e, per, 0..donors.len());
+    }
+    let mut eps: Vec<usize> = episodes.clone();
+    eps.sort_unstable();
+    eps.dedup();
+    let report = WmEvalReport {
+        episodes: eps.len(),
+        samples: picked.len(),
+        imagined_mse: img.mse(),
+        vae_recon_mse: rec.mse(),
+        copy_current_mse: copy.mse(),
+        mismatched_future_mse: if donors.is_empty() {
+            f64::NAN
+        } else {
+            mism.mse()
+        },
+        mismatched_samples: donors.len(),
+        mean_frame_mse: meanf.mse(),
+        psnr_imagined: psnr(img.mse()),
+        psnr_copy_current: psnr(copy.mse()),
+        denoise_t: cfg.denoise_t,
+        denoise_mse: den.mse(),
+        imagined_mse_per_view: img.mse_per_view(),
+        copy_current_mse_per_view: copy.mse_per_view(),
+        plan_sensitivity: (ps.2 > 0).then(|| ps.0 / ps.1.max(1e-12)),
+        plan_swap_rms: (ps.2 > 0).then(|| ps.0 / ps.2 as f64),
+        anchor_swap_rms: (ps.2 > 0).then(|| ps.1 / ps.2 as f64),
+    };
+    Ok((report, WmEvalFrames { real, imagined }))
+}
