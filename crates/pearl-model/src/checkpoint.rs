@@ -53,14 +53,16 @@ impl Manifest {
     }
 }
 
-/// Save the trainable weights, config and manifest of `store` into `dir`.
+/// Save the policy weights of `store` ([`policy_weights`]: the trainable ones, plus every
+/// frozen one the config's rule names, e.g. a fully trained small backbone), config and manifest
+/// into `dir`.
 pub fn save(
     dir: &Path,
     cfg: &PearlConfig,
     store: &ParamStore,
     manifest: &Manifest,
 ) -> anyhow::Result<()> {
-    save_weights(dir, cfg, &store.trainable_tensors(), manifest)
+    save_weights(dir, cfg, &policy_weights(store, cfg), manifest)
 }
 
 /// The policy's own weights in `store` (every name [`crate::params::sft_rule`] selects, whether the store

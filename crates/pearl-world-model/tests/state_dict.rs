@@ -56,7 +56,7 @@ fn small_preset_has_the_same_dit_layout() -> anyhow::Result<()> {
     let cfg = UwmConfig::small(4);
     let _m = Uwm::small(&cfg, rec.vb(DType::F32, &Device::Cpu))?;
     let s = rec.shapes();
-    assert_eq!(s["noise_pred_net.pos_embed"], vec![1, 16, 128]);
+    assert_eq!(s["noise_pred_net.pos_embed"], vec![1, 40, 128]);
     assert_eq!(
         s["noise_pred_net.obs_patchifier.patch_encoder.weight"],
         vec![128, 4, 2, 4, 4]

@@ -66,9 +66,11 @@ fn rollout_is_deterministic_for_a_fixed_template_and_seed() -> anyhow::Result<()
         max_abs(&a)? <= 1.0 + 1e-6,
         "the last DDIM step returns the clipped x0"
     );
-    // Action timestep 99 is selectable and changes the rollout.
-    let t99 = m.imagine(&cond, &noise.clone().with_action_t(99), false)?;
-    assert!(max_abs(&(&a - &t99)?)? > 0.0);
+    // The small preset rolls out at the video-only training timestep 99; UWM's 90 is
+    // selectable and changes the rollout.
+    assert_eq!(noise.action_t, 99);
+    let t90 = m.imagine(&cond, &noise.clone().with_action_t(90), false)?;
+    assert!(max_abs(&(&a - &t90)?)? > 0.0);
     // Bad inputs are errors, not panics.
     assert!(m.imagine(&cond.narrow(0, 0, 2)?, &noise, false).is_err());
     assert!(m
@@ -246,7 +248,14 @@ fn condition_window_decode_and_autoregressive_reconditioning() -> anyhow::Result
 /// timestep order, clipping) fails this even for a well-trained model.
 #[test]
 fn denoise_from_a_noised_real_future_returns_it_after_training() -> anyhow::Result<()> {
-    let cfg = tiny();
+    let mut cfg = tiny();
+    if let pearl_world_model::CodecConfig::Small(c) = &mut cfg.codec {
+        c.widths = vec![16, 16, 16, 16]; // 8 x 8 latents: quick to memorise
+    }
+    // Tokens at least as wide as a patch (4 x 2 x 2 x 2 = 32), or the DiT cannot even pass its
+    // input through.
+    cfg.patch = [2, 2, 2];
+    cfg.embed_dim = 64;
     let dev = Device::Cpu;
     let store = ParamStore::new(3, |n| n.starts_with("noise_pred_net."));
     let m = Uwm::small(&cfg, store.vb(DType::F32, &dev))?;
@@ -268,7 +277,7 @@ fn denoise_from_a_noised_real_future_returns_it_after_training() -> anyhow::Resu
             ..Default::default()
         },
     )?;
-    for _ in 0..150 {
+    for _ in 0..600 {
         let (t, on, an) = m.draw_video_noise(4, &mut rng)?;
         let cond4 = cond.repeat((4, 1))?;
         let x04 = x0.repeat((4, 1, 1, 1, 1, 1))?;
