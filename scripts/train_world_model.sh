@@ -30,6 +30,6 @@ print(','.join(sorted(set(metaworld.MT50(seed=0).train_classes) - policy)))")
 fi
 "$PEARL" train-vae --preset small --dataset "$DATA" --dataset "$WM_DATA" --steps $((${VAE_STEPS:-700} * S)) \
   --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --out "$OUT/vae"
-"$PEARL" train-wm --preset small --dataset "$DATA" --dataset "$WM_DATA" --steps $((${WM_STEPS:-2000} * S)) \
+"$PEARL" train-wm --preset small --dataset "$DATA" --dataset "$WM_DATA" --steps $((${WM_STEPS:-4000} * S)) \
   --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --out "$OUT/wm" --vae "$OUT/vae"
 "$PEARL" wm-eval --world-model "$OUT/wm" --dataset "$DATA" --out "$OUT/wm_eval"

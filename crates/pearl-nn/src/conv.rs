@@ -10,7 +10,7 @@
 
 use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Module, Result, Shape, Tensor};
-use candle_nn::{Init, VarBuilder};
+use candle_nn::VarBuilder;
 
 /// Square-kernel convolution with symmetric zero padding, `groups = 1`, `dilation = 1`.
 #[derive(Clone, Debug)]
@@ -58,15 +58,7 @@ impl Conv2d {
             candle_nn::init::DEFAULT_KAIMING_NORMAL,
         )?;
         let bias = if bias {
-            let bound = 1. / ((cin * k * k) as f64).sqrt();
-            Some(vb.get_with_hints(
-                cout,
-                "bias",
-                Init::Uniform {
-                    lo: -bound,
-                    up: bound,
-                },
-            )?)
+            Some(crate::linear::uniform_bias(cout, cin * k * k, &vb)?)
         } else {
             None
         };

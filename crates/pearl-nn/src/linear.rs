@@ -108,16 +108,8 @@ impl Linear {
             "weight",
             candle_nn::init::DEFAULT_KAIMING_NORMAL,
         )?;
-        let bound = 1.0 / (d_in as f64).sqrt();
         let bias = if bias {
-            Some(vb.get_with_hints(
-                d_out,
-                "bias",
-                Init::Uniform {
-                    lo: -bound,
-                    up: bound,
-                },
-            )?)
+            Some(uniform_bias(d_out, d_in, &vb)?)
         } else {
             None
         };
@@ -217,6 +209,19 @@ impl CustomOp1 for FrozenMatmulT {
     fn bwd(&self, _arg: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
         Ok(Some(grad.matmul(&self.w)?))
     }
+}
+
+/// PyTorch's default bias: `bias` of `n` values uniform in `+-1/sqrt(fan_in)`.
+pub fn uniform_bias(n: usize, fan_in: usize, vb: &VarBuilder) -> Result<Tensor> {
+    let bound = 1.0 / (fan_in as f64).sqrt();
+    vb.get_with_hints(
+        n,
+        "bias",
+        Init::Uniform {
+            lo: -bound,
+            up: bound,
+        },
+    )
 }
 
 /// `x @ w^T` (any rank, flattened to 2-D) with the input-only backward when it applies:

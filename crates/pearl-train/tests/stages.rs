@@ -554,3 +554,28 @@ fn max_diff_any(a: &Snap, b: &Snap) -> anyhow::Result<f32> {
     };
     max_diff(&f(a)?, &f(b)?)
 }
+
+/// The committed world model (`assets/small-world-model`, the quickstart's default) loads with
+/// its measured latent scale and the trained rollout timestep, and imagines finite frames.
+#[test]
+fn committed_world_model_loads_and_imagines() -> anyhow::Result<()> {
+    use pearl_world_model::LatentWorldModel;
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/small-world-model");
+    let (cfg, uwm) = pearl_train::stages::world_model::load_world_model(&dir, &Device::Cpu)?;
+    assert_eq!(cfg.world_model.rollout_action_t, 99);
+    match &cfg.world_model.codec {
+        pearl_world_model::CodecConfig::Small(c) => assert!(c.latent_scale != 1.0),
+        other => anyhow::bail!("unexpected codec {other:?}"),
+    }
+    let window = Rng::new(0).rand((1, 4, 3, 64, 64), 0.0, 1.0, DType::F32, &Device::Cpu)?;
+    let cond = uwm.encode_condition(&window, false)?;
+    let noise = uwm.rollout_noise(1, &mut Rng::new(1))?;
+    let frames = uwm.decode_frames(&uwm.imagine(&cond, &noise, false)?)?;
+    assert_eq!(frames.dims(), &[1, 2, 2, 3, 64, 64]);
+    assert!(frames
+        .flatten_all()?
+        .to_vec1::<f32>()?
+        .iter()
+        .all(|x| x.is_finite()));
+    Ok(())
+}

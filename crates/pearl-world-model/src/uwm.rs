@@ -355,15 +355,28 @@ impl<C: LatentCodec> Uwm<C> {
                 self.ddim.timesteps()
             );
         }
+        let eps0 = noise.obs.to_device(&self.device)?.to_dtype(self.dtype)?;
+        let x = self
+            .ddim
+            .add_noise(&x0.to_dtype(self.dtype)?, &eps0, &vec![t_start; b])?;
+        self.ddim_steps(cond, noise, x, t_start, false)
+    }
+
+    /// The DDIM steps `t <= t_max` of the action-free rollout from `x` (action channel: the
+    /// template's action noise at `noise.action_t`, as in `sample_marginal_next_obs`).
+    fn ddim_steps(
+        &self,
+        cond: &Tensor,
+        noise: &RolloutNoise,
+        mut x: Tensor,
+        t_max: usize,
+        train: bool,
+    ) -> Result<Tensor> {
         let cond = cond.to_dtype(self.dtype)?;
         let action = noise.action.to_device(&self.device)?.to_dtype(self.dtype)?;
         let action_tok = self.net.embed_action(&action)?;
-        let eps0 = noise.obs.to_device(&self.device)?.to_dtype(self.dtype)?;
-        let mut x = self
-            .ddim
-            .add_noise(&x0.to_dtype(self.dtype)?, &eps0, &vec![t_start; b])?;
-        for &t in self.ddim.timesteps().iter().filter(|&&t| t <= t_start) {
-            let eps = self.predict_obs_eps(&cond, &action_tok, &x, noise.action_t, t, false)?;
+        for &t in self.ddim.timesteps().iter().filter(|&&t| t <= t_max) {
+            let eps = self.predict_obs_eps(&cond, &action_tok, &x, noise.action_t, t, train)?;
             x = self.ddim.step(&eps, t, &x)?;
         }
         Ok(x)
@@ -416,15 +429,8 @@ impl<C: LatentCodec> LatentWorldModel for Uwm<C> {
                 noise.obs.dims()
             );
         }
-        let cond = cond.to_dtype(self.dtype)?;
-        let action = noise.action.to_device(&self.device)?.to_dtype(self.dtype)?;
-        let action_tok = self.net.embed_action(&action)?;
-        let mut x = noise.obs.to_device(&self.device)?.to_dtype(self.dtype)?;
-        for &t in self.ddim.timesteps() {
-            let eps = self.predict_obs_eps(&cond, &action_tok, &x, noise.action_t, t, train)?;
-            x = self.ddim.step(&eps, t, &x)?;
-        }
-        Ok(x)
+        let x = noise.obs.to_device(&self.device)?.to_dtype(self.dtype)?;
+        self.ddim_steps(cond, noise, x, usize::MAX, train)
     }
 
     fn latent_shape(&self) -> [usize; 5] {
