@@ -4,7 +4,7 @@
 # action noise) plus the policy tasks' demonstrations; the small VAE first, then the
 # video-only DiT over it; then `pearl wm-eval` on the policy tasks' held-out episodes.
 # This is the command that made assets/small-world-model (copy OUT/wm/checkpoint/{config.json,
-# world_model.safetensors} there). ~2 h on a 2-core machine; STEPS_SCALE scales the steps.
+# world_model.safetensors} there). ~1.5 h on a 2-core machine; STEPS_SCALE scales the steps.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PEARL=${PEARL:-target/release/pearl}

@@ -2,8 +2,9 @@
 //! of metrics that is present: loss terms (`loss*`), learning rate (`lr*`), gradient norm
 //! (`grad_norm*`), validation (`val*`) and, for CRG-PRL runs, the per-round score and group std
 //! (`score[k]`, `group_std[k]`), the guardrails (`kl`, `edit`, `bc`), the PPO clip fraction and
-//! the normalised write-back diagnostic (`edit_rms[k]`). Loss panels use `log10` when every
-//! value is positive.
+//! the normalised write-back diagnostic (`edit_rms[k]`); for SFT runs the refinement diagnostics
+//! (`beta[k]`, `plan_to_anchor[k]`, `writeback_rms[k]`, `plan_sensitivity`). Loss panels use
+//! `log10` when every value is positive.
 //!
 //! Text needs a system font (plotters' `ttf` feature, e.g. Debian's `fonts-dejavu-core`). When no
 //! font can be loaded the curves are drawn without captions, tick labels or legends.
@@ -31,7 +32,7 @@ struct Panel {
     log10: bool,
 }
 
-const TITLES: [&str; 9] = [
+const TITLES: [&str; 13] = [
     "loss terms",
     "learning rate",
     "gradient norm",
@@ -41,6 +42,10 @@ const TITLES: [&str; 9] = [
     "guardrails (KL, edit, BC)",
     "PPO clip fraction",
     "RMS((u_k - u_k^SFT) / c_k) per round",
+    "composer beta_k per round",
+    "||beta_k P_plan(z_k)|| / ||q_anchor|| per round",
+    "write-back RMS(w_k delta_k) per round",
+    "plan sensitivity (held-out)",
 ];
 
 fn family(key: &str) -> Option<usize> {
@@ -60,6 +65,11 @@ fn family(key: &str) -> Option<usize> {
             "kl" | "edit" | "bc" => Some(6),
             "clip_frac" => Some(7),
             "edit_rms" => Some(8),
+            "mse" | "dct" | "align" => Some(0),
+            "beta" => Some(9),
+            "plan_to_anchor" => Some(10),
+            "writeback_rms" => Some(11),
+            "plan_sensitivity" => Some(12),
             _ => None,
         }
     }
