@@ -314,3 +314,25 @@ fn plan_projector_learns_from_the_action_loss_alone() -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// The small preset trains its whole backbone (`training.train_backbone`): every backbone
+/// weight must then get a usable gradient too (no fused op without a backward on the path).
+#[test]
+fn full_backbone_training_reaches_every_backbone_weight() -> anyhow::Result<()> {
+    let mut cfg = tiny_cfg();
+    cfg.training.train_backbone = true;
+    let store = ParamStore::new(0, pearl_model::params::sft_rule(&cfg));
+    let policy = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+    perturb_zero_init(&store, 2)?;
+    let loss = sft_like_loss(&policy, &cfg, 11, DType::F32, 1.0)?;
+    let vars = store.vars();
+    assert!(vars
+        .iter()
+        .any(|(n, _)| pearl_model::params::is_backbone(n) && !n.contains("lora")));
+    let dead = dead_gradients(&loss, &vars)?;
+    assert!(
+        dead.is_empty(),
+        "backbone weights without a gradient: {dead:?}"
+    );
+    Ok(())
+}
