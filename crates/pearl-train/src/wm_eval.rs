@@ -184,7 +184,8 @@ pub fn evaluate(
             let (e, per) = sq_err(pred, &b.future)?;
             acc.add(&e, per, 0..bsz);
         }
-        if let Some(p) = policy {
+        // Plan sensitivity needs a donor row: a last batch of one row is skipped.
+        if let Some(p) = policy.filter(|_| bsz >= 2) {
             let input = crate::stages::sft::policy_input(&b, DType::F32, data.bos_id, data.pad_id)?;
             let s = p.plan_sensitivity(&input, &mut rng)?;
             ps.0 += s.plan_swap_rms * bsz as f64;
