@@ -1,5 +1,5 @@
-//! Stand-in for `pearl data ...` until the integrator wires `pearl-cli/src/cmd/data.rs` into
-//! the `pearl` binary: `cargo run -p pearl-data --example datacli -- stats DIR --json`.
+//! The `pearl data ...` commands (`pearl-cli/src/cmd/data.rs`) without building the `pearl`
+//! binary: `cargo run -p pearl-data --example datacli -- stats DIR --json`.
 
 #[path = "../../pearl-cli/src/cmd/data.rs"]
 mod data;

@@ -18,7 +18,7 @@
 //! and success 1 where `t / (T-1) >= 1 - success_tail`; negatives are (a) frames of another
 //! task's episode with this task's instruction (progress 0, success 0), (b) reversed order
 //! (progress "rewound" to each shown frame's own `t / (T-1)`, or 0; success 0), (c) shuffled
-//! order (progress 0, success 0). The dataset loop is the integrator's; [`LearnedScorer::loss`]
+//! order (progress 0, success 0). The dataset loop is the caller's; [`LearnedScorer::loss`]
 //! and [`LearnedScorer::train_step`] are the pieces it calls.
 
 use candle_core::{DType, Device, Module, Tensor, D};

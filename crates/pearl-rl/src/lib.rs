@@ -1,6 +1,6 @@
 //! CRG-PRL: Causal Refinement-Grouped Process-Reward RL (paper Sec. 3.5, App. B).
 //!
-//! The pieces are pure tensor functions and small traits, so the integrator wires them to the
+//! The pieces are pure tensor functions and small traits, so the training stage (`pearl_train::stages::rl`) wires them to the
 //! model (RefineNet / FutureEncoder / frozen WM) without this crate depending on it:
 //! - [`mdp`]: the inner MDP's fixed-variance Gaussian policy scale `sigma_k` and the SFT
 //!   write-back scale `c_k` (App. B.1);

@@ -1,6 +1,6 @@
 //! The contract between the server and a policy implementation.
 //!
-//! The server never depends on the model crate: the integrator implements [`PolicyRunner`]
+//! The server never depends on the model crate: the policy runtime implements [`PolicyRunner`]
 //! for the real model and hands it to [`crate::serve`].
 
 use serde::Serialize;
@@ -118,7 +118,7 @@ impl ServerMetadata {
     }
 }
 
-/// A policy the server can run. Implemented by the integrator for the real model.
+/// A policy the server can run. Implemented by the policy runtime for the real model.
 pub trait PolicyRunner: Send + Sync + 'static {
     /// Shapes the server validates against and reports to clients. Called once at start-up.
     fn metadata(&self) -> ServerMetadata;

@@ -95,7 +95,7 @@ mod tests {
         for (w, p) in s.write_backs().iter().zip([0.169, 0.138, 0.106, 0.072]) {
             assert!((w - p).abs() < 0.004, "{w} vs {p}");
         }
-        // Exact values of diffusers' squaredcos_cap_v2 (ANCHORS.md section 1).
+        // Exact values of diffusers' squaredcos_cap_v2 (diffusers `betas_for_alpha_bar`, `squaredcos_cap_v2`).
         assert!((s.plan_noise_std() - 0.0910).abs() < 1e-3);
         assert!((s.write_back(3) - 0.0753).abs() < 1e-3);
         Ok(())
