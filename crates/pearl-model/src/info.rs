@@ -28,11 +28,20 @@ pub fn info_json(cfg: &PearlConfig) -> anyhow::Result<Value> {
     let counts = param_counts(cfg)?;
     let sched = RefineSchedule::new(&cfg.refine)?;
     let get = |k: &str| counts.get(k).copied().unwrap_or(0);
+    // The small preset trains its whole backbone (`training.train_backbone`): count it as
+    // trained there, as frozen where LoRA adapts a frozen base (the paper).
+    let backbone = get("backbone_frozen");
+    let (backbone_frozen, backbone_trained) = if cfg.training.train_backbone {
+        (0, backbone)
+    } else {
+        (backbone, 0)
+    };
     let trainable: usize = counts
         .iter()
         .filter(|(k, _)| !k.ends_with("_frozen"))
         .map(|(_, v)| *v)
-        .sum();
+        .sum::<usize>()
+        + backbone_trained;
     Ok(json!({
         "preset": cfg.preset,
         "params": {
@@ -46,7 +55,8 @@ pub fn info_json(cfg: &PearlConfig) -> anyhow::Result<Value> {
             "meta_queries_and_composer": get("meta_queries_and_composer"),
             "meta_query_bottleneck": get("meta_query_bottleneck"),
             "trainable_total": trainable,
-            "backbone_frozen": get("backbone_frozen"),
+            "backbone_frozen": backbone_frozen,
+            "backbone_trained": backbone_trained,
             "world_model_frozen": get("world_model_frozen"),
             "vae_frozen": get("vae_frozen"),
         },

@@ -36,3 +36,16 @@ fn paper_preset_matches_table_6() -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+/// The small preset trains its backbone: `pearl info` counts it as trained, not frozen.
+#[test]
+fn small_preset_counts_its_backbone_as_trained() -> anyhow::Result<()> {
+    let cfg = pearl_model::PearlConfig::small();
+    let v = pearl_model::info::info_json(&cfg)?;
+    let p = &v["params"];
+    assert_eq!(p["backbone_frozen"], 0);
+    let trained = p["backbone_trained"].as_u64().unwrap_or(0);
+    assert!(trained > 0);
+    assert!(p["trainable_total"].as_u64().unwrap_or(0) > trained);
+    Ok(())
+}
