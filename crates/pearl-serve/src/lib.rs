@@ -20,7 +20,7 @@ pub mod wire;
 use std::time::Duration;
 
 pub use batcher::StatsSnapshot;
-pub use error::{BadRequest, ServeError};
+pub use error::{BadRequest, MsgpackError, ServeError};
 pub use server::{serve, serve_with_shutdown, spawn, ServerHandle};
 pub use types::{ImageU8, Observation, PolicyInput, PolicyRunner, ServerMetadata};
 

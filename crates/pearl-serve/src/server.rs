@@ -16,24 +16,18 @@ use axum::routing::{get, post};
 use axum::Router;
 use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::service::TowerToHyperService;
+use serde::Serialize;
 use tokio::net::TcpListener;
 use tokio::sync::{mpsc, oneshot, watch, Semaphore};
+use tracing::Instrument as _;
 
 use crate::batcher::{Batcher, JobOutput, Stats};
-use crate::error::{BadRequest, ServeError};
-#[cfg(test)]
-use crate::msgpack::Value;
-use crate::msgpack::{self, DecodeLimits, Encoder};
+use crate::error::{BadRequest, ServeError, CLOSE_GOING_AWAY, CLOSE_NORMAL};
+use crate::msgpack::{self, DecodeLimits, Value};
 use crate::obs::{self, History, ParseLimits};
 use crate::types::{PolicyRunner, ServerMetadata};
 use crate::wire::{self, Field};
 use crate::ServerConfig;
-
-/// Websocket close codes (RFC 6455).
-const CLOSE_NORMAL: u16 = 1000;
-const CLOSE_GOING_AWAY: u16 = 1001;
-const CLOSE_TOO_BIG: u16 = 1009;
-const CLOSE_INTERNAL: u16 = 1011;
 
 struct Sessions {
     map: HashMap<String, (History, u64)>,
@@ -92,43 +86,26 @@ impl Sessions {
     }
 }
 
-/// Encodes the metadata frame: the [`ServerMetadata`] fields plus `observation_keys`,
-/// `max_request_bytes` and `protocol`.
-fn metadata_frame(meta: &ServerMetadata, cfg: &ServerConfig) -> Vec<u8> {
-    let mut e = Encoder::new();
-    e.map_len(12);
-    e.str("action_horizon");
-    e.uint(meta.action_horizon as u64);
-    e.str("action_dim");
-    e.uint(meta.action_dim as u64);
-    e.str("k");
-    e.uint(meta.k as u64);
-    e.str("state_dim");
-    e.uint(meta.state_dim as u64);
-    e.str("history");
-    e.uint(meta.history as u64);
-    e.str("image_size");
-    e.uint(meta.image_size as u64);
-    e.str("cameras");
-    e.array_len(meta.cameras.len());
-    for c in &meta.cameras {
-        e.str(c);
-    }
-    e.str("observation_keys");
-    let keys = meta.observation_keys();
-    e.array_len(keys.len());
-    for k in &keys {
-        e.str(k);
-    }
-    e.str("model");
-    e.str(&meta.model);
-    e.str("max_request_bytes");
-    e.uint(cfg.max_request_bytes as u64);
-    e.str("max_batch");
-    e.uint(cfg.max_batch as u64);
-    e.str("protocol");
-    e.str("openpi-websocket");
-    e.buf
+/// The metadata frame: the [`ServerMetadata`] fields plus `observation_keys`,
+/// `max_request_bytes`, `max_batch` and `protocol`, as a str-keyed map.
+#[derive(Serialize)]
+struct MetadataFrame<'a> {
+    #[serde(flatten)]
+    meta: &'a ServerMetadata,
+    observation_keys: Vec<String>,
+    max_request_bytes: usize,
+    max_batch: usize,
+    protocol: &'static str,
+}
+
+fn metadata_frame(meta: &ServerMetadata, cfg: &ServerConfig) -> anyhow::Result<Vec<u8>> {
+    Ok(msgpack::encode_named(&MetadataFrame {
+        meta,
+        observation_keys: meta.observation_keys(),
+        max_request_bytes: cfg.max_request_bytes,
+        max_batch: cfg.max_batch,
+        protocol: "openpi-websocket",
+    })?)
 }
 
 /// Encodes one openpi reply: `actions` (H x A `<f4` ndarray), `policy_timing`,
@@ -140,41 +117,30 @@ fn encode_reply(
     prev_total_ms: Option<f64>,
 ) -> Vec<u8> {
     let h = out.actions.len();
-    let mut data = Vec::with_capacity(h * action_dim * 4);
-    for row in &out.actions {
-        for v in row {
-            data.extend_from_slice(&v.to_le_bytes());
-        }
-    }
-    let mut e = Encoder::new();
-    e.map_len(3);
-    e.str("actions");
-    e.ndarray("<f4", &[h, action_dim], &data);
-    e.str("policy_timing");
-    e.map_len(1);
-    e.str("infer_ms");
-    e.f64(out.infer_ms);
-    e.str("server_timing");
-    e.map_len(if prev_total_ms.is_some() { 4 } else { 3 });
-    e.str("infer_ms");
-    e.f64(server_ms);
-    e.str("queue_ms");
-    e.f64(out.queue_ms);
-    e.str("batch_size");
-    e.uint(out.batch_size as u64);
+    let data = out.actions.iter().flatten().flat_map(|v| v.to_le_bytes());
+    let mut server_timing = vec![
+        ("infer_ms".into(), server_ms.into()),
+        ("queue_ms".into(), out.queue_ms.into()),
+        ("batch_size".into(), (out.batch_size as u64).into()),
+    ];
     if let Some(p) = prev_total_ms {
-        e.str("prev_total_ms");
-        e.f64(p);
+        server_timing.push(("prev_total_ms".into(), p.into()));
     }
-    e.buf
+    msgpack::encode(&msgpack::map([
+        (
+            "actions",
+            msgpack::ndarray("<f4", &[h, action_dim], data.collect()),
+        ),
+        (
+            "policy_timing",
+            msgpack::map([("infer_ms", out.infer_ms.into())]),
+        ),
+        ("server_timing", Value::Map(server_timing)),
+    ]))
 }
 
 fn ack(what: &str) -> Vec<u8> {
-    let mut e = Encoder::new();
-    e.map_len(1);
-    e.str("__ack__");
-    e.str(what);
-    e.buf
+    msgpack::encode(&msgpack::map([("__ack__", what.into())]))
 }
 
 fn as_map(f: Field) -> Result<Vec<(String, Field)>, BadRequest> {
@@ -195,8 +161,7 @@ async fn ws_request(
     t0: Instant,
     prev_total_ms: Option<f64>,
 ) -> Result<Vec<u8>, ServeError> {
-    let v = msgpack::decode(bytes, DecodeLimits::default())
-        .map_err(|e| BadRequest::new(format!("not a valid msgpack message: {e}")))?;
+    let v = msgpack::decode(bytes, DecodeLimits::default())?;
     let map = as_map(wire::from_msgpack(v)?)?;
     // Control messages of openpi forks (`episode_start` / `episode_end`): acknowledged; both
     // start a fresh history.
@@ -237,16 +202,43 @@ async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
 async fn ws_session(mut socket: WebSocket, st: Arc<AppState>) {
     st.stats.ws_connections.fetch_add(1, Ordering::Relaxed);
     let _active = WsActive::new(&st.stats);
-    ws_loop(&mut socket, &st).await;
+    tracing::debug!("websocket opened");
+    let why = ws_loop(&mut socket, &st).await;
+    tracing::debug!(reason = why, "websocket closed");
 }
 
-async fn ws_loop(socket: &mut WebSocket, st: &AppState) {
+/// Why the server stopped reading a transport error: the message was too large, or another
+/// websocket failure.
+fn transport_error(e: axum::Error, max_request_bytes: usize) -> ServeError {
+    let e = e.into_inner();
+    match e.downcast_ref::<tungstenite::Error>() {
+        Some(tungstenite::Error::Capacity(c)) => ServeError::TooLarge(format!(
+            "messages are limited to {max_request_bytes} bytes ({c})"
+        )),
+        _ => ServeError::Websocket(e.to_string()),
+    }
+}
+
+/// Logs a failed request and counts it when the client is at fault.
+fn count_error(st: &AppState, e: &ServeError) {
+    if e.is_bad_request() {
+        st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
+        tracing::warn!(error = %e, "bad request");
+    } else if matches!(e, ServeError::Websocket(_)) {
+        tracing::debug!(error = %e, "websocket error");
+    } else {
+        tracing::warn!(error = %e, "request failed");
+    }
+}
+
+/// Serves one websocket until it ends; returns why.
+async fn ws_loop(socket: &mut WebSocket, st: &AppState) -> &'static str {
     if socket
         .send(Message::Binary(st.metadata_frame.clone()))
         .await
         .is_err()
     {
-        return;
+        return "client gone before the metadata frame";
     }
     let mut hist = History::new(st.meta.history);
     let mut shutdown = st.shutdown.clone();
@@ -256,38 +248,27 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) {
             r = tokio::time::timeout(st.cfg.idle_timeout, socket.recv()) => r,
             _ = stopped(&mut shutdown) => {
                 close(socket, CLOSE_GOING_AWAY, "server shutting down").await;
-                return;
+                return "server shutting down";
             }
         };
         let msg = match next {
             Err(_) => {
                 close(socket, CLOSE_NORMAL, "idle timeout").await;
-                return;
+                return "idle timeout";
             }
-            Ok(None) => return,
+            Ok(None) => return "client gone",
             Ok(Some(Err(e))) => {
                 // Oversized frames/messages and protocol violations land here.
-                let text = format!("websocket error: {e}");
-                let too_big = text.contains("too long") || text.contains("too big");
-                if too_big {
-                    st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
-                }
-                let msg = if too_big {
-                    format!(
-                        "request too large: messages are limited to {} bytes ({e})",
-                        st.cfg.max_request_bytes
-                    )
-                } else {
-                    text
-                };
-                let _ = socket.send(Message::Text(msg.into())).await;
-                let code = if too_big {
-                    CLOSE_TOO_BIG
-                } else {
-                    CLOSE_INTERNAL
-                };
-                close(socket, code, "error, message included in previous frame").await;
-                return;
+                let e = transport_error(e, st.cfg.max_request_bytes);
+                count_error(st, &e);
+                let _ = socket.send(Message::Text(e.to_string().into())).await;
+                close(
+                    socket,
+                    e.ws_close_code(),
+                    "error, message included in previous frame",
+                )
+                .await;
+                return "transport error";
             }
             Ok(Some(Ok(m))) => m,
         };
@@ -298,34 +279,32 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) {
                 "expected a binary msgpack frame, got a text frame".to_string(),
             ))),
             Message::Ping(_) | Message::Pong(_) => continue,
-            Message::Close(_) => return,
+            Message::Close(_) => return "closed by the client",
         };
         match result {
             Ok(reply) => {
                 if socket.send(Message::Binary(reply.into())).await.is_err() {
-                    return;
+                    return "client gone before the reply";
                 }
                 prev_total_ms = Some(t0.elapsed().as_secs_f64() * 1000.0);
             }
             Err(e) => {
-                if matches!(e, ServeError::Bad(_)) {
-                    st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
-                }
+                count_error(st, &e);
                 if socket
                     .send(Message::Text(e.to_string().into()))
                     .await
                     .is_err()
                 {
-                    return;
+                    return "client gone before the error";
                 }
                 if st.cfg.ws_close_on_error {
                     close(
                         socket,
-                        CLOSE_INTERNAL,
+                        e.ws_close_code(),
                         "error, message included in previous frame",
                     )
                     .await;
-                    return;
+                    return "closed after an error";
                 }
             }
         }
@@ -339,9 +318,11 @@ async fn ws_route(
     match ws {
         Ok(ws) => {
             let max = st.cfg.max_request_bytes;
+            // The session task runs in the connection's span (peer address).
+            let span = tracing::Span::current();
             ws.max_message_size(max)
                 .max_frame_size(max)
-                .on_upgrade(move |socket| ws_session(socket, st))
+                .on_upgrade(move |socket| ws_session(socket, st).instrument(span))
         }
         Err(_) => json_error(
             StatusCode::BAD_REQUEST,
@@ -361,9 +342,7 @@ fn json_error(status: StatusCode, msg: &str) -> Response {
 }
 
 fn serve_error(st: &AppState, e: &ServeError) -> Response {
-    if matches!(e, ServeError::Bad(_) | ServeError::TooLarge(_)) {
-        st.stats.bad_requests.fetch_add(1, Ordering::Relaxed);
-    }
+    count_error(st, e);
     let status = StatusCode::from_u16(e.http_status()).unwrap_or(StatusCode::INTERNAL_SERVER_ERROR);
     json_error(status, &e.to_string())
 }
@@ -545,7 +524,7 @@ where
     let (sd_tx, sd_rx) = watch::channel(false);
     let (alive_tx, mut alive_rx) = mpsc::channel::<()>(1);
     let st = Arc::new(AppState {
-        metadata_frame: metadata_frame(&meta, &cfg).into(),
+        metadata_frame: metadata_frame(&meta, &cfg)?.into(),
         meta,
         cfg: cfg.clone(),
         batcher,
@@ -563,7 +542,7 @@ where
     tracing::info!(addr = ?listener.local_addr().ok(), "pearl-serve listening");
     tokio::pin!(shutdown);
     loop {
-        let (stream, _peer) = tokio::select! {
+        let (stream, peer) = tokio::select! {
             _ = &mut shutdown => break,
             acc = listener.accept() => match acc {
                 Ok(x) => x,
@@ -577,6 +556,7 @@ where
         };
         let Ok(permit) = permits.clone().try_acquire_owned() else {
             tracing::warn!(
+                %peer,
                 "connection limit {} reached, dropping a connection",
                 cfg.max_connections
             );
@@ -588,24 +568,33 @@ where
         let mut sd = sd_rx.clone();
         let idle = cfg.idle_timeout;
         let grace = cfg.shutdown_grace;
-        tokio::spawn(async move {
-            let _permit = permit;
-            let mut b = hyper::server::conn::http1::Builder::new();
-            b.timer(TokioTimer::new())
-                .header_read_timeout(idle)
-                .keep_alive(true);
-            let conn = b
-                .serve_connection(TokioIo::new(stream), svc)
-                .with_upgrades();
-            tokio::pin!(conn);
-            tokio::select! {
-                _ = conn.as_mut() => {}
-                _ = stopped(&mut sd) => {
-                    conn.as_mut().graceful_shutdown();
-                    let _ = tokio::time::timeout(grace, conn).await;
+        let span = tracing::debug_span!("conn", %peer);
+        tokio::spawn(
+            async move {
+                let _permit = permit;
+                tracing::debug!("connection opened");
+                let mut b = hyper::server::conn::http1::Builder::new();
+                b.timer(TokioTimer::new())
+                    .header_read_timeout(idle)
+                    .keep_alive(true);
+                let conn = b
+                    .serve_connection(TokioIo::new(stream), svc)
+                    .with_upgrades();
+                tokio::pin!(conn);
+                let r = tokio::select! {
+                    r = conn.as_mut() => r,
+                    _ = stopped(&mut sd) => {
+                        conn.as_mut().graceful_shutdown();
+                        tokio::time::timeout(grace, conn).await.unwrap_or(Ok(()))
+                    }
+                };
+                match r {
+                    Ok(()) => tracing::debug!("connection closed or upgraded"),
+                    Err(e) => tracing::debug!(error = %e, "connection error"),
                 }
             }
-        });
+            .instrument(span),
+        );
     }
     let _ = sd_tx.send(true);
     drop(app);
@@ -683,11 +672,16 @@ mod tests {
             cameras: vec!["image".into(), "wrist_image".into()],
             model: "m".into(),
         };
-        let b = metadata_frame(&meta, &ServerConfig::default());
+        let b = metadata_frame(&meta, &ServerConfig::default()).unwrap();
         let Value::Map(m) = msgpack::decode(&b, DecodeLimits::default()).unwrap() else {
             panic!("not a map")
         };
         assert_eq!(m.len(), 12);
-        assert!(m.iter().all(|(k, _)| matches!(k, Value::Str(_))));
+        assert!(m.iter().all(|(k, _)| matches!(k, Value::String(_))));
+        let get = |k: &str| &m.iter().find(|(x, _)| x.as_str() == Some(k)).unwrap().1;
+        assert_eq!(get("image_size").as_u64(), Some(224));
+        assert_eq!(get("model").as_str(), Some("m"));
+        assert_eq!(get("protocol").as_str(), Some("openpi-websocket"));
+        assert_eq!(get("observation_keys").as_array().map(|a| a.len()), Some(4));
     }
 }

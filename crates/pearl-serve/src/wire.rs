@@ -4,7 +4,7 @@
 use base64::Engine as _;
 
 use crate::error::BadRequest;
-use crate::msgpack::Value;
+use crate::msgpack::{key_str, Value};
 
 /// numpy element types the server reads.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -190,11 +190,12 @@ impl Field {
 }
 
 fn usize_of(v: &Value) -> Option<usize> {
-    match v {
-        Value::Int(i) => usize::try_from(*i).ok(),
-        Value::UInt(u) => usize::try_from(*u).ok(),
-        _ => None,
-    }
+    v.as_u64().and_then(|u| usize::try_from(u).ok())
+}
+
+fn text_of(s: rmpv::Utf8String) -> Result<String, BadRequest> {
+    s.into_str()
+        .ok_or_else(|| BadRequest::new("msgpack str is not UTF-8".to_string()))
 }
 
 /// Converts a decoded msgpack value, recognising openpi's `__ndarray__` / `__npgeneric__`
@@ -202,13 +203,12 @@ fn usize_of(v: &Value) -> Option<usize> {
 pub fn from_msgpack(v: Value) -> Result<Field, BadRequest> {
     Ok(match v {
         Value::Nil => Field::Nil,
-        Value::Bool(b) => Field::Bool(b),
-        Value::Int(i) => Field::Num(i as f64),
-        Value::UInt(u) => Field::Num(u as f64),
+        Value::Boolean(b) => Field::Bool(b),
+        Value::Integer(i) => Field::Num(i.as_f64().unwrap_or(f64::NAN)),
         Value::F32(f) => Field::Num(f as f64),
         Value::F64(f) => Field::Num(f),
-        Value::Str(s) => Field::Str(s),
-        Value::Bin(b) => Field::Bytes(b),
+        Value::String(s) => Field::Str(text_of(s)?),
+        Value::Binary(b) => Field::Bytes(b),
         Value::Ext(t, _) => {
             return Err(BadRequest::new(format!(
                 "msgpack ext type {t} is not supported"
@@ -216,7 +216,7 @@ pub fn from_msgpack(v: Value) -> Result<Field, BadRequest> {
         }
         Value::Array(a) => Field::List(a.into_iter().map(from_msgpack).collect::<Result<_, _>>()?),
         Value::Map(m) => {
-            let is = |name: &str| m.iter().any(|(k, _)| k.as_key() == Some(name));
+            let is = |name: &str| m.iter().any(|(k, _)| key_str(k) == Some(name));
             if is("__ndarray__") {
                 return ndarray_from_msgpack(m).map(Field::Array);
             }
@@ -225,7 +225,7 @@ pub fn from_msgpack(v: Value) -> Result<Field, BadRequest> {
             }
             let mut out = Vec::with_capacity(m.len());
             for (k, val) in m {
-                let key = match k.as_key() {
+                let key = match key_str(&k) {
                     Some(s) => s.to_string(),
                     None => return Err(BadRequest::new("map keys must be strings".to_string())),
                 };
@@ -237,14 +237,14 @@ pub fn from_msgpack(v: Value) -> Result<Field, BadRequest> {
 }
 
 fn take(m: &mut Vec<(Value, Value)>, key: &str) -> Option<Value> {
-    let i = m.iter().position(|(k, _)| k.as_key() == Some(key))?;
+    let i = m.iter().position(|(k, _)| key_str(k) == Some(key))?;
     Some(m.swap_remove(i).1)
 }
 
 fn ndarray_from_msgpack(mut m: Vec<(Value, Value)>) -> Result<NdArray, BadRequest> {
     let data = match take(&mut m, "data") {
-        Some(Value::Bin(b)) => b,
-        Some(Value::Str(s)) => s.into_bytes(),
+        Some(Value::Binary(b)) => b,
+        Some(Value::String(s)) => s.into_bytes(),
         _ => {
             return Err(BadRequest::new(
                 "__ndarray__: `data` must be bytes".to_string(),
@@ -252,7 +252,7 @@ fn ndarray_from_msgpack(mut m: Vec<(Value, Value)>) -> Result<NdArray, BadReques
         }
     };
     let dtype = match take(&mut m, "dtype") {
-        Some(v) => match v.as_key() {
+        Some(v) => match key_str(&v) {
             Some(s) => s.to_string(),
             None => {
                 return Err(BadRequest::new(
@@ -281,12 +281,11 @@ fn ndarray_from_msgpack(mut m: Vec<(Value, Value)>) -> Result<NdArray, BadReques
 
 fn npgeneric_from_msgpack(mut m: Vec<(Value, Value)>) -> Result<Field, BadRequest> {
     match take(&mut m, "data") {
-        Some(Value::Bool(b)) => Ok(Field::Bool(b)),
-        Some(Value::Int(i)) => Ok(Field::Num(i as f64)),
-        Some(Value::UInt(u)) => Ok(Field::Num(u as f64)),
+        Some(Value::Boolean(b)) => Ok(Field::Bool(b)),
+        Some(Value::Integer(i)) => Ok(Field::Num(i.as_f64().unwrap_or(f64::NAN))),
         Some(Value::F32(f)) => Ok(Field::Num(f as f64)),
         Some(Value::F64(f)) => Ok(Field::Num(f)),
-        Some(Value::Str(s)) => Ok(Field::Str(s)),
+        Some(Value::String(s)) => Ok(Field::Str(text_of(s)?)),
         _ => Err(BadRequest::new(
             "__npgeneric__: `data` must be a number or bool".to_string(),
         )),
@@ -362,7 +361,6 @@ pub fn json_numpy_f32(values: &[f32], shape: &[usize]) -> serde_json::Value {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::msgpack::Encoder;
 
     #[test]
     fn dtype_strings() {
@@ -388,30 +386,48 @@ mod tests {
     #[test]
     fn msgpack_ndarray_bin_or_str_keys() {
         for bin_keys in [true, false] {
-            let mut e = Encoder::new();
-            e.map_len(4);
-            let key = |e: &mut Encoder, k: &str| {
+            let key = |k: &str| {
                 if bin_keys {
-                    e.bin(k.as_bytes())
+                    Value::Binary(k.as_bytes().to_vec())
                 } else {
-                    e.str(k)
+                    Value::from(k)
                 }
             };
-            key(&mut e, "__ndarray__");
-            e.bool(true);
-            key(&mut e, "data");
-            e.bin(&[1, 2, 3]);
-            key(&mut e, "dtype");
-            e.str("|u1");
-            key(&mut e, "shape");
-            e.array_len(1);
-            e.uint(3);
-            let v = crate::msgpack::decode(&e.buf, Default::default()).unwrap();
+            let v = Value::Map(vec![
+                (key("__ndarray__"), Value::Boolean(true)),
+                (key("data"), Value::Binary(vec![1, 2, 3])),
+                (key("dtype"), Value::from("|u1")),
+                (key("shape"), Value::Array(vec![Value::from(3)])),
+            ]);
+            let v =
+                crate::msgpack::decode(&crate::msgpack::encode(&v), Default::default()).unwrap();
             match from_msgpack(v).unwrap() {
                 Field::Array(a) => assert_eq!(a.to_f64().unwrap(), vec![1.0, 2.0, 3.0]),
                 other => panic!("not an array: {other:?}"),
             }
         }
+    }
+
+    #[test]
+    fn msgpack_scalars_and_npgeneric() {
+        let v = Value::Array(vec![
+            Value::from(-3),
+            Value::from(u64::MAX),
+            Value::F32(0.5),
+            crate::msgpack::map([("__npgeneric__", true.into()), ("data", 2.5.into())]),
+        ]);
+        let Field::List(l) = from_msgpack(v).unwrap() else {
+            panic!("not a list")
+        };
+        assert_eq!(
+            l,
+            vec![
+                Field::Num(-3.0),
+                Field::Num(u64::MAX as f64),
+                Field::Num(0.5),
+                Field::Num(2.5)
+            ]
+        );
     }
 
     #[test]
