@@ -7,6 +7,10 @@
 //! * Teacher (world-model) preprocessing: stretch one side (chosen at random) by `U(0, 7 %)`
 //!   and centre-crop back to the original size; one draw shared by every frame of a sample.
 //! * Evaluation: centre crop of 90 % of the area resized back (OFT's `center_crop`).
+//!
+//! Every resize of a camera frame to the policy's `image_size` goes through [`resize_rgb`]:
+//! training samples ([`ImageF32::from_rgb`]), the server (`pearl_serve::obs`) and the policy
+//! runtime (`pearl_runtime`), so training and serving see the same pixels.
 
 use image::imageops::FilterType;
 use image::RgbImage;
@@ -22,13 +26,14 @@ pub struct ImageF32 {
 }
 
 impl ImageF32 {
-    /// From an RGB image, resized to `size x size` (bilinear) unless it already has that size.
+    /// From an RGB image, resized to `size x size` with [`resize_rgb`] unless it already has
+    /// that size.
     pub fn from_rgb(img: &RgbImage, size: usize) -> Self {
         let resized;
         let img = if img.dimensions() == (size as u32, size as u32) {
             img
         } else {
-            resized = image::imageops::resize(img, size as u32, size as u32, FilterType::Triangle);
+            resized = resize_rgb(img, size as u32, size as u32);
             &resized
         };
         let (w, h) = (img.width() as usize, img.height() as usize);
@@ -56,6 +61,19 @@ impl ImageF32 {
     fn at(&self, c: usize, y: usize, x: usize) -> f32 {
         self.data[(c * self.h + y) * self.w + x]
     }
+}
+
+/// Area of the evaluation centre crop ([`center_crop`]; OpenVLA-OFT's 0.9).
+pub const EVAL_CROP_AREA: f32 = 0.9;
+
+/// The pipeline's one image resize, to `width x height`: the `image` crate's `Triangle` filter
+/// (bilinear; on a downscale the kernel widens with the scale, so it averages like an area
+/// filter instead of aliasing). A copy when the size already matches.
+pub fn resize_rgb(img: &RgbImage, width: u32, height: u32) -> RgbImage {
+    if img.dimensions() == (width, height) {
+        return img.clone();
+    }
+    image::imageops::resize(img, width, height, FilterType::Triangle)
 }
 
 /// Bilinear resample of the box `(x0, y0, bw, bh)` (source pixels, may be fractional) to
@@ -139,7 +157,7 @@ pub fn random_crop(img: &ImageF32, area: f32, rng: &mut Rng) -> ImageF32 {
     crop_resize(img, x0, y0, bw, bh, img.h, img.w)
 }
 
-/// Centre crop of `area` (evaluation; OFT uses 0.9), resized back.
+/// Centre crop of `area` (evaluation; OFT uses [`EVAL_CROP_AREA`]), resized back.
 pub fn center_crop(img: &ImageF32, area: f32) -> ImageF32 {
     let s = area.clamp(0.0, 1.0).sqrt();
     let (bw, bh) = (img.w as f32 * s, img.h as f32 * s);

@@ -6,7 +6,6 @@
 
 use crate::dataset::LeRobotDataset;
 use anyhow::{bail, Context, Result};
-use image::imageops::FilterType;
 use image::RgbImage;
 use plotters::prelude::*;
 use std::path::Path;
@@ -146,7 +145,7 @@ pub fn contact_sheet(
     for (ci, cam) in cameras.iter().enumerate() {
         for (i, &t) in picks.iter().enumerate() {
             let img = ds.image(cam, ep.from + t)?;
-            let img = image::imageops::resize(&img, CELL - 4, CELL - 4, FilterType::Triangle);
+            let img = crate::augment::resize_rgb(&img, CELL - 4, CELL - 4);
             image::imageops::overlay(
                 &mut sheet,
                 &img,

@@ -12,7 +12,8 @@
 //!   `t+H, t+H+1` clamped to `<= L-1`, laid out `[view][frame]`.
 
 use crate::augment::{
-    augment_train, center_crop, AugmentConfig, ImageF32, Stretch, TEACHER_MAX_STRETCH,
+    augment_train, center_crop, AugmentConfig, ImageF32, Stretch, EVAL_CROP_AREA,
+    TEACHER_MAX_STRETCH,
 };
 use crate::dataset::LeRobotDataset;
 use crate::stats::BoundsQ99;
@@ -279,7 +280,7 @@ impl SampleBuilder {
             let img = load(cam, t)?;
             let img = match &self.mode {
                 ImageMode::Train(cfg) => augment_train(&img, cfg, rng),
-                ImageMode::Eval => center_crop(&img, 0.9),
+                ImageMode::Eval => center_crop(&img, EVAL_CROP_AREA),
                 ImageMode::Plain => img,
             };
             images.extend_from_slice(&img.data);

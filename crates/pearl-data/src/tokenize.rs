@@ -22,6 +22,9 @@ pub const OPENVLA_SUFFIX_TOKEN: u32 = 29871;
 pub const OPENVLA_PAD_ID: u32 = 32000;
 /// Special tokens of the word-level tokenizer (ids 0..4).
 pub const WORD_SPECIALS: [&str; 4] = ["[PAD]", "[UNK]", "[BOS]", "[EOS]"];
+/// The tokens that open a prompt, looked up in this order: the word-level tokenizer's `[BOS]`,
+/// LLaMA-2's `<s>`.
+pub const BOS_TOKENS: [&str; 2] = ["[BOS]", "<s>"];
 
 /// A tokenizer plus the prompt that wraps each instruction.
 #[derive(Clone)]
@@ -82,6 +85,29 @@ impl PromptTokenizer {
     /// The small preset: a word-level tokenizer saved at `path` by [`build_word_level`].
     pub fn word_level(path: impl AsRef<Path>) -> Result<Self> {
         Self::from_file(path, OPENVLA_PROMPT, Vec::new(), 0)
+    }
+
+    /// The prompt tokenizer of a run or checkpoint of `preset`: the word-level one
+    /// ([`Self::word_level`]) for the small preset, LLaMA-2's with OpenVLA's prompt
+    /// ([`Self::openvla`]) otherwise. Training writes `path` and serving reads it back
+    /// through this one rule.
+    pub fn for_preset(path: impl AsRef<Path>, preset: &str) -> Result<Self> {
+        if preset == "small" {
+            Self::word_level(path)
+        } else {
+            Self::openvla(path)
+        }
+    }
+
+    /// The BOS id of the prompts: the first of [`BOS_TOKENS`] in the vocabulary, else
+    /// `config_bos` (the model config's `bos_token_id`). The single source of the id: the data
+    /// set-up writes it into the config, the policy runtime and the RL stage read it back from
+    /// a checkpoint's `tokenizer.json` with this function.
+    pub fn bos_id_or(&self, config_bos: u32) -> u32 {
+        BOS_TOKENS
+            .iter()
+            .find_map(|t| self.tok.token_to_id(t))
+            .unwrap_or(config_bos)
     }
 
     pub fn pad_id(&self) -> u32 {
@@ -214,6 +240,20 @@ mod tests {
         let unk = tok.encode("fly away").unwrap();
         assert!(unk.contains(&1));
         assert_eq!(tok.inner().id_to_token(0).as_deref(), Some("[PAD]"));
+        // The BOS id comes from the vocabulary, not from the fallback.
+        assert_eq!(tok.bos_id_or(1), 2);
+        let small = PromptTokenizer::for_preset(&path, "small").unwrap();
+        assert_eq!((small.bos_id_or(9), small.pad_id()), (2, 0));
+    }
+
+    #[test]
+    fn bos_falls_back_to_the_config() {
+        let json = r#"{"version":"1.0","truncation":null,"padding":null,"added_tokens":[],
+            "normalizer":null,"pre_tokenizer":null,"post_processor":null,"decoder":null,
+            "model":{"type":"WordLevel","vocab":{"go":0},"unk_token":"go"}}"#;
+        let bare: Tokenizer = json.parse().unwrap();
+        let p = PromptTokenizer::new(bare, "{instruction}", vec![], 0);
+        assert_eq!(p.bos_id_or(7), 7);
     }
 
     #[test]

@@ -212,44 +212,42 @@ fn parse_image(
         width: w,
         data: a.data.clone(),
     };
-    Ok(resize_bilinear(&img, size, size))
+    resize(&img, size, size)
 }
 
-/// Bilinear resize with half-pixel centres (OpenCV `INTER_LINEAR` / `F.interpolate(...,
-/// mode="bilinear", align_corners=False)` without antialiasing). Identity when sizes match.
-pub fn resize_bilinear(img: &ImageU8, out_h: usize, out_w: usize) -> ImageU8 {
+/// Resizes to `out_h x out_w` with the training pipeline's resize
+/// ([`pearl_data::augment::resize_rgb`], the `image` crate's `Triangle` filter), so a frame the
+/// server resizes has the pixels a training sample of the same frame has. Identity when the
+/// sizes match. Refuses an image whose buffer is not `height * width * 3` bytes.
+pub fn resize(img: &ImageU8, out_h: usize, out_w: usize) -> Result<ImageU8, BadRequest> {
     if img.height == out_h && img.width == out_w {
-        return img.clone();
+        return Ok(img.clone());
     }
-    let taps = |in_n: usize, out_n: usize| -> Vec<(usize, usize, f32)> {
-        let scale = in_n as f32 / out_n as f32;
-        (0..out_n)
-            .map(|o| {
-                let src = ((o as f32 + 0.5) * scale - 0.5).max(0.0);
-                let i0 = (src.floor() as usize).min(in_n - 1);
-                let i1 = (i0 + 1).min(in_n - 1);
-                (i0, i1, src - i0 as f32)
-            })
-            .collect()
-    };
-    let ys = taps(img.height, out_h);
-    let xs = taps(img.width, out_w);
-    let mut data = Vec::with_capacity(out_h * out_w * 3);
-    for &(y0, y1, fy) in &ys {
-        for &(x0, x1, fx) in &xs {
-            for c in 0..3 {
-                let top = img.at(y0, x0, c) as f32 * (1.0 - fx) + img.at(y0, x1, c) as f32 * fx;
-                let bot = img.at(y1, x0, c) as f32 * (1.0 - fx) + img.at(y1, x1, c) as f32 * fx;
-                let v = top * (1.0 - fy) + bot * fy;
-                data.push(v.round().clamp(0.0, 255.0) as u8);
-            }
+    let side = |n: usize| u32::try_from(n).ok();
+    let bytes = img
+        .height
+        .checked_mul(img.width)
+        .and_then(|v| v.checked_mul(3));
+    let rgb = match (side(img.width), side(img.height), side(out_w), side(out_h)) {
+        (Some(w), Some(h), Some(_), Some(_)) if bytes == Some(img.data.len()) => {
+            image::RgbImage::from_raw(w, h, img.data.clone())
         }
+        _ => None,
     }
-    ImageU8 {
+    .ok_or_else(|| {
+        BadRequest::new(format!(
+            "image buffer of {} bytes does not hold {}x{}x3",
+            img.data.len(),
+            img.height,
+            img.width
+        ))
+    })?;
+    let out = pearl_data::augment::resize_rgb(&rgb, out_w as u32, out_h as u32);
+    Ok(ImageU8 {
         height: out_h,
         width: out_w,
-        data,
-    }
+        data: out.into_raw(),
+    })
 }
 
 /// Reads an observation from a request map (openpi or OFT keys, see `docs/serving.md`).
@@ -454,15 +452,57 @@ mod tests {
     #[test]
     fn resize_identity_and_constant() {
         let img = ImageU8::new(4, 6, (0..72).map(|i| i as u8).collect()).unwrap();
-        assert_eq!(resize_bilinear(&img, 4, 6), img);
+        assert_eq!(resize(&img, 4, 6).unwrap(), img);
         let flat = ImageU8::new(5, 7, vec![77; 105]).unwrap();
-        let r = resize_bilinear(&flat, 3, 2);
+        let r = resize(&flat, 3, 2).unwrap();
         assert_eq!((r.height, r.width), (3, 2));
         assert!(r.data.iter().all(|&v| v == 77));
-        // 2x downscale of a 2x2 checker block averages each pair of pixels.
+        // A 2x downscale averages each pair of pixels.
         let img = ImageU8::new(1, 2, vec![0, 0, 0, 200, 200, 200]).unwrap();
-        let r = resize_bilinear(&img, 1, 1);
+        let r = resize(&img, 1, 1).unwrap();
         assert_eq!(r.data, vec![100, 100, 100]);
+    }
+
+    /// An off-size camera frame parsed by the server has exactly the pixels the training
+    /// pipeline's resize gives the same frame (`ImageF32::from_rgb`, what samples are made of).
+    #[test]
+    fn server_resize_is_the_training_resize() {
+        let (h, w, size) = (37usize, 53usize, 16usize);
+        let data: Vec<u8> = (0..h * w * 3).map(|i| ((i * 7919) % 251) as u8).collect();
+        let meta = ServerMetadata {
+            action_horizon: 2,
+            action_dim: 1,
+            k: 1,
+            state_dim: 1,
+            history: 1,
+            image_size: size,
+            cameras: vec!["image".into()],
+            model: "test".into(),
+        };
+        let array = crate::wire::NdArray::new("|u1", vec![h, w, 3], data.clone()).unwrap();
+        let map = vec![
+            ("observation/image".to_string(), Field::Array(array)),
+            (
+                "observation/state".to_string(),
+                Field::List(vec![Field::Num(0.5)]),
+            ),
+            ("prompt".to_string(), Field::Str("go".into())),
+        ];
+        let lim = ParseLimits {
+            max_image_side: 1024,
+        };
+        let served = parse_request(&map, &meta, lim)
+            .unwrap()
+            .obs
+            .images
+            .remove(0);
+        let rgb = image::RgbImage::from_raw(w as u32, h as u32, data).unwrap();
+        let trained = pearl_data::augment::ImageF32::from_rgb(&rgb, size);
+        let served_f32: Vec<f32> = {
+            let rgb = image::RgbImage::from_raw(size as u32, size as u32, served.data).unwrap();
+            pearl_data::augment::ImageF32::from_rgb(&rgb, size).data
+        };
+        assert_eq!(served_f32, trained.data);
     }
 
     #[test]

@@ -82,7 +82,8 @@ pub struct ServerMetadata {
     pub state_dim: usize,
     /// Proprio history length (P) the policy reads.
     pub history: usize,
-    /// Side of the square images the policy reads; the server resizes to it.
+    /// Side of the square images the policy reads; the server resizes to it (with the
+    /// training pipeline's resize, [`crate::obs::resize`]).
     pub image_size: usize,
     /// Camera names in the order of `PolicyInput::images`, e.g. `["image", "wrist_image"]`.
     pub cameras: Vec<String>,

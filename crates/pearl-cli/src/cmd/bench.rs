@@ -2,6 +2,7 @@
 //! like paper Table 8, with the share of time in backbone / world model / RefineNet (+ the
 //! FutureEncoder and composer) / action head.
 
+use std::path::PathBuf;
 use std::time::Instant;
 
 use candle_core::{DType, Device};
@@ -11,6 +12,7 @@ use pearl_model::synthetic::synthetic_input;
 use pearl_model::{PearlConfig, PearlPolicy};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
+use pearl_runtime::Policy;
 
 #[derive(Args)]
 pub struct BenchArgs {
@@ -33,6 +35,10 @@ pub struct BenchArgs {
     /// alignment terms are left out, as in `benches/torch_policy/torch_policy.py --train`).
     #[arg(long)]
     pub train: bool,
+    /// Time this checkpoint's policy (a run directory or its `checkpoint/`) instead of freshly
+    /// initialised `--preset` weights; its own chunk length is measured (`--horizon` unused).
+    #[arg(long, conflicts_with = "train")]
+    pub checkpoint: Option<PathBuf>,
 }
 
 #[derive(Default, Clone, Copy)]
@@ -146,22 +152,35 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     }
     println!("| K | H | batch | latency median (ms) | p90 (ms) | throughput (Hz) | backbone | world model | refine | head |");
     println!("|---|---|---|---|---|---|---|---|---|---|");
-    for &h in &a.horizon {
-        let mut cfg = PearlConfig::preset(&a.preset)?;
-        cfg.action_head.horizon = h;
-        let store = ParamStore::new(0, trainable_sft);
-        let policy = PearlPolicy::new(&cfg, store.vb(DType::F32, &dev))?;
+    // The runtime's policy: the checkpoint's (its own chunk length), or the preset's with
+    // chunk length `h`.
+    let load = |h: usize| match &a.checkpoint {
+        Some(dir) => Policy::from_checkpoint(dir, &dev),
+        None => {
+            let mut cfg = PearlConfig::preset(&a.preset)?;
+            cfg.action_head.horizon = h;
+            Policy::random_init(cfg, 0, &dev)
+        }
+    };
+    let horizons = match a.checkpoint {
+        Some(_) => &[0][..],
+        None => &a.horizon[..],
+    };
+    for &h in horizons {
+        let policy = load(h)?;
+        let (cfg, model) = (policy.config(), policy.model());
+        let h = cfg.action_head.horizon;
         for &k in &a.k {
             for &b in &a.batch {
                 let mut rng = Rng::new(1);
-                let input = synthetic_input(&cfg, b, 16, &mut rng, &dev)?;
+                let input = synthetic_input(cfg, b, 16, &mut rng, &dev)?;
                 for _ in 0..2 {
-                    timed_query(&policy, &input, k, &mut rng)?;
+                    timed_query(model, &input, k, &mut rng)?;
                 }
                 let mut lat = vec![];
                 let mut tot = Split::default();
                 for _ in 0..a.iters.max(1) {
-                    let s = timed_query(&policy, &input, k, &mut rng)?;
+                    let s = timed_query(model, &input, k, &mut rng)?;
                     lat.push(s.backbone + s.world_model + s.refine + s.head);
                     tot.backbone += s.backbone;
                     tot.world_model += s.world_model;

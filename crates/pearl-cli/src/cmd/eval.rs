@@ -8,7 +8,7 @@ use anyhow::Context;
 use clap::Args;
 use plotters::prelude::*;
 
-use super::serve::{PearlRunner, ServeArgs};
+use super::serve::ServeArgs;
 
 #[derive(Args)]
 pub struct EvalArgs {
@@ -119,7 +119,7 @@ fn bar_chart(
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     std::fs::create_dir_all(&a.out)?;
-    let runner = Arc::new(PearlRunner::load(&a.policy)?);
+    let runner = Arc::new(a.policy.policy()?);
     let results = a.out.join(format!("eval_{}.json", a.sim));
     let drv = driver(&a);
     let rt = tokio::runtime::Runtime::new()?;

@@ -5,11 +5,12 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::Args;
 use pearl_data::BatchTensors;
-use pearl_model::checkpoint::{self, STATS_FILE, TOKENIZER_FILE};
+use pearl_model::checkpoint::{STATS_FILE, TOKENIZER_FILE};
 use pearl_nn::optim::{AdamWConfig, LrSchedule};
 use pearl_rl::learned::LearnedScorer;
 use pearl_rl::robometer::{RobometerClient, RobometerConfig};
 use pearl_rl::{RewardScorer, RlConfig};
+use pearl_runtime::Checkpoint;
 use pearl_train::stages::data::setup;
 use pearl_train::stages::rl::{param_groups, write_back, RlStage};
 use pearl_train::stages::runner::{self, Optimisation};
@@ -120,9 +121,16 @@ pub fn run(x: RlArgs) -> anyhow::Result<()> {
         rl.h_judge = h;
     }
     rl.validate()?;
-    let sft_dir = checkpoint::resolve_dir(&x.checkpoint);
-    let sft_cfg = checkpoint::read_config(&sft_dir)?;
-    let mut a = StageArgs::new(&sft_cfg.preset, x.dataset.clone(), x.steps, x.out.clone());
+    // The checkpoint's artifacts (config, tokenizer, statistics), checked before the data
+    // set-up; `RlStage::load` derives the prompt ids from them as the runtime does.
+    let sft = Checkpoint::open(&x.checkpoint)?;
+    let sft_dir = sft.dir.clone();
+    let mut a = StageArgs::new(
+        &sft.config.preset,
+        x.dataset.clone(),
+        x.steps,
+        x.out.clone(),
+    );
     a.resume = x.resume.clone();
     a.seed = x.seed;
     a.batch_size = Some(rl.batch);
@@ -134,8 +142,7 @@ pub fn run(x: RlArgs) -> anyhow::Result<()> {
     let data = setup(&a, &a.out)?;
     check_same_artifacts(&sft_dir, &a.out)?;
     let scorer = scorer_from_spec(&x.scorer, &dev)?;
-    let mut stage = RlStage::load(&sft_dir, rl.clone(), scorer, data.ds.tasks().to_vec(), &dev)?
-        .with_prompt_ids(data.bos_id, data.pad_id);
+    let mut stage = RlStage::load(&sft_dir, rl.clone(), scorer, data.ds.tasks().to_vec(), &dev)?;
     // c_k: estimated once before RL on frozen SFT rollouts, stored with the run; a resumed run
     // reads it back.
     let stored = a.resume.as_ref().map(|r| write_back::load(r)).transpose()?;
@@ -213,9 +220,9 @@ pub struct RlScoreArgs {
 /// (the quantity CRG-PRL raises, measured without exploration), printed as JSON.
 pub fn run_score(x: RlScoreArgs) -> anyhow::Result<()> {
     let dev = candle_core::Device::Cpu;
-    let dir = checkpoint::resolve_dir(&x.checkpoint);
-    let cfg = checkpoint::read_config(&dir)?;
-    let mut a = StageArgs::new(&cfg.preset, x.dataset.clone(), 1, x.out.clone());
+    let ckpt = Checkpoint::open(&x.checkpoint)?;
+    let dir = ckpt.dir.clone();
+    let mut a = StageArgs::new(&ckpt.config.preset, x.dataset.clone(), 1, x.out.clone());
     a.seed = x.seed;
     a.val_batches = x.batches.max(1);
     let data = setup(&a, &a.out)?;
@@ -230,8 +237,7 @@ pub fn run_score(x: RlScoreArgs) -> anyhow::Result<()> {
         scorer_from_spec(&x.scorer, &dev)?,
         data.ds.tasks().to_vec(),
         &dev,
-    )?
-    .with_prompt_ids(data.bos_id, data.pad_id);
+    )?;
     let mut rewards = vec![];
     for (i, b) in data.val_batches(&a, x.batch_size)?.iter().enumerate() {
         let b = b.to_tensors(&dev)?;

@@ -72,10 +72,10 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
             .flat_map(|d| d.tasks().iter().cloned())
             .collect();
         build_word_level(&tasks, &openvla_prompt("{instruction}"), &tok_path)?;
-        PromptTokenizer::word_level(&tok_path)?
+        PromptTokenizer::for_preset(&tok_path, &base.preset)?
     } else {
         let src = args.dataset.join(TOKENIZER_FILE);
-        let t = PromptTokenizer::openvla(&src).with_context(|| {
+        let t = PromptTokenizer::for_preset(&src, &base.preset).with_context(|| {
             format!(
                 "the openvla-7b preset needs LLaMA-2's tokenizer.json at {}",
                 src.display()
@@ -88,10 +88,9 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
     if cfg.preset == "small" {
         cfg = cfg.with_vocab(tokenizer.vocab_size());
     }
-    let bos_id = ["[BOS]", "<s>"]
-        .iter()
-        .find_map(|t| tokenizer.inner().token_to_id(t))
-        .unwrap_or(cfg.backbone.llm.bos_token_id);
+    // Written into the config (so into every checkpoint); the runtime and the RL stage derive
+    // it back from the checkpoint's tokenizer with the same function.
+    let bos_id = tokenizer.bos_id_or(cfg.backbone.llm.bos_token_id);
     cfg.backbone.llm.bos_token_id = bos_id;
     let pad_id = tokenizer.pad_id();
     let (mut train_rows, mut val_rows, mut offset) = (vec![], vec![], 0);

@@ -13,7 +13,7 @@ pub mod write_back;
 use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
-use pearl_data::BatchTensors;
+use pearl_data::{BatchTensors, PromptTokenizer};
 use pearl_model::checkpoint::{self, Manifest, STATS_FILE, TOKENIZER_FILE};
 use pearl_model::params::trainable_rl;
 use pearl_model::refine::future_encoder::FutureEncoder;
@@ -45,6 +45,19 @@ pub fn prompt_input(b: &BatchTensors, bos_id: u32, pad_id: u32) -> anyhow::Resul
         bos_id,
         pad_id,
     )?)
+}
+
+/// The prompt ids of a checkpoint: BOS by [`PromptTokenizer::bos_id_or`] (the rule the data
+/// set-up wrote into the config) on its `tokenizer.json`, pad the tokenizer's; the config's ids
+/// when the checkpoint holds no tokenizer.
+fn checkpoint_prompt_ids(dir: &Path, cfg: &PearlConfig) -> anyhow::Result<(u32, u32)> {
+    let llm = &cfg.backbone.llm;
+    let path = dir.join(TOKENIZER_FILE);
+    if !path.exists() {
+        return Ok((llm.bos_token_id, llm.pad_token_id));
+    }
+    let tok = PromptTokenizer::for_preset(&path, &cfg.preset)?;
+    Ok((tok.bos_id_or(llm.bos_token_id), tok.pad_id()))
 }
 
 /// The optimizer groups of Table 7: RefineNet at `lr_refine`, FutureEncoder at `lr_future`.
@@ -125,8 +138,7 @@ impl RlStage {
         }
         let reference = frozen_reference(&loaded.policy, &cfg, &sft_dir, dev)?;
         let w = loaded.policy.refinement().schedule.write_backs()[..cfg.refine.k].to_vec();
-        let bos_id = cfg.backbone.llm.bos_token_id;
-        let pad_id = cfg.backbone.llm.pad_token_id;
+        let (bos_id, pad_id) = checkpoint_prompt_ids(&sft_dir, &cfg)?;
         Ok(Self {
             store: loaded.store,
             policy: loaded.policy,
@@ -146,7 +158,8 @@ impl RlStage {
         })
     }
 
-    /// Use the prompt ids of the data set-up (they must be the ones the SFT run used).
+    /// Override the prompt ids [`Self::load`] derived from the checkpoint (they must be the
+    /// ones the SFT run used).
     pub fn with_prompt_ids(mut self, bos_id: u32, pad_id: u32) -> Self {
         self.bos_id = bos_id;
         self.pad_id = pad_id;
