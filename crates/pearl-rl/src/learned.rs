@@ -213,6 +213,21 @@ pub struct LabelledSequence {
     pub success: Vec<f32>,
 }
 
+/// Progress MSE of the best constant predictor (the labels' mean) on `seqs`: the level a scorer
+/// that reads nothing from the frames reaches, against which a held-out progress MSE is judged.
+pub fn constant_progress_mse(seqs: &[LabelledSequence]) -> f64 {
+    let labels: Vec<f64> = seqs
+        .iter()
+        .flat_map(|s| s.progress.iter().map(|&p| p as f64))
+        .collect();
+    if labels.is_empty() {
+        return 0.0;
+    }
+    let n = labels.len() as f64;
+    let mean = labels.iter().sum::<f64>() / n;
+    labels.iter().map(|p| (p - mean).powi(2)).sum::<f64>() / n
+}
+
 /// Model inputs (and optional targets) as tensors.
 #[derive(Clone, Debug)]
 pub struct ScorerBatch {
@@ -808,6 +823,20 @@ mod tests {
             task: task.into(),
             frames: (0..len).map(|i| frame(i as u8 * 10, 5, 4)).collect(),
         }
+    }
+
+    #[test]
+    fn constant_baseline_is_the_label_variance() {
+        let seq = |p: Vec<f32>| LabelledSequence {
+            frames: vec![],
+            instruction: String::new(),
+            success: vec![0.0; p.len()],
+            progress: p,
+        };
+        // Labels 0, 0.5, 1, 0.5: mean 0.5, variance 0.125.
+        let v = constant_progress_mse(&[seq(vec![0.0, 0.5]), seq(vec![1.0, 0.5])]);
+        assert!((v - 0.125).abs() < 1e-12);
+        assert_eq!(constant_progress_mse(&[]), 0.0);
     }
 
     #[test]

@@ -2,7 +2,7 @@
 
 use serde::{Deserialize, Serialize};
 
-use crate::ddim::DdimConfig;
+use crate::ddim::{DdimConfig, PredictionType};
 
 /// UWM's observation encoder: per (view, frame) image a ResNet-18 with GroupNorm, fc -> embed.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -96,6 +96,14 @@ pub struct UwmConfig {
     /// UWM zero-initialises every adaLN modulation and the final linear (`true`). `false`
     /// draws them from N(0, 0.02^2) so an untrained model is not the zero map (CPU tests).
     pub adaln_zero_init: bool,
+    /// Also condition on the codec latent of the window's last frame per view, embedded per
+    /// patch and added to the observation patch tokens (`false`: UWM, whose only condition is
+    /// the global ResNet feature vector read by AdaLN). The small preset sets it: a global
+    /// vector read by AdaLN does not let a CPU-sized DiT redraw the scene (docs/world_model.md).
+    /// The latent block follows the ResNet features in the condition vector, so the policy's
+    /// `q_k` steers both.
+    #[serde(default)]
+    pub latent_condition: bool,
     pub obs_encoder: ObsEncoderConfig,
     pub codec: CodecConfig,
 }
@@ -119,6 +127,7 @@ impl UwmConfig {
             ddim: DdimConfig::uwm(),
             rollout_action_t: 90,
             adaln_zero_init: true,
+            latent_condition: false,
             obs_encoder: ObsEncoderConfig {
                 image_size: 128,
                 resize: Some(240),
@@ -154,9 +163,15 @@ impl UwmConfig {
             mlp_ratio: 4,
             qkv_bias: true,
             num_registers: 4,
-            ddim: DdimConfig::uwm(),
+            // x0-prediction: an epsilon model's x0 estimate at t = 90 amplifies its error by
+            // 1/sqrt(a_90) ~ 6.4, which a CPU-sized DiT does not get small (docs/world_model.md).
+            ddim: DdimConfig {
+                prediction_type: PredictionType::Sample,
+                ..DdimConfig::uwm()
+            },
             rollout_action_t: 99,
             adaln_zero_init: false,
+            latent_condition: true,
             obs_encoder: ObsEncoderConfig {
                 image_size: 64,
                 resize: None,
@@ -178,14 +193,31 @@ impl UwmConfig {
         }
     }
 
-    /// Condition vector width: views x frames x per-image embedding (paper 3072, small 256).
-    pub fn cond_dim(&self) -> usize {
+    /// Global (AdaLN) condition width: views x frames x per-image embedding (paper 3072,
+    /// small 256).
+    pub fn global_cond_dim(&self) -> usize {
         self.num_views * self.num_frames * self.obs_encoder.embed_dim
     }
 
-    /// AdaLN input width: condition + timestep embedding (paper 3584).
+    /// Width of the latent block of the condition: views x `C * h * w` of one frame (0 unless
+    /// `latent_condition`; small 2048).
+    pub fn latent_cond_dim(&self) -> usize {
+        if self.latent_condition {
+            let hw = self.latent_hw();
+            self.num_views * self.codec.latent_channels() * hw * hw
+        } else {
+            0
+        }
+    }
+
+    /// Condition vector width `[global | latent]` (paper 3072, small 256 + 2048).
+    pub fn cond_dim(&self) -> usize {
+        self.global_cond_dim() + self.latent_cond_dim()
+    }
+
+    /// AdaLN input width: global condition + timestep embedding (paper 3584).
     pub fn adaln_dim(&self) -> usize {
-        self.cond_dim() + self.timestep_embed_dim
+        self.global_cond_dim() + self.timestep_embed_dim
     }
 
     /// Latent side per frame (paper 224 / 8 = 28, small 64 / 8 = 8).
@@ -216,7 +248,7 @@ impl UwmConfig {
         (self.num_frames / self.patch[0]) * (hw / self.patch[1]) * (hw / self.patch[2])
     }
 
-    /// All observation patch tokens (paper 98, small 8).
+    /// All observation patch tokens (paper 98, small 32).
     pub fn num_patch_tokens(&self) -> usize {
         self.num_views * self.patches_per_view()
     }
@@ -336,7 +368,10 @@ mod tests {
         assert_eq!(p.seq_len(), 16 + 98 + 24);
         let s = UwmConfig::small(4);
         s.validate().unwrap();
-        assert_eq!(s.cond_dim(), 256);
+        assert_eq!(s.global_cond_dim(), 256);
+        assert_eq!(s.cond_dim(), 256 + 2 * 4 * 16 * 16);
+        assert_eq!(s.adaln_dim(), 256 + 64);
+        assert_eq!(p.latent_cond_dim(), 0);
         assert_eq!(s.latent_shape(), [2, 4, 2, 16, 16]);
         assert_eq!(s.num_patch_tokens(), 32);
         assert_eq!(s.seq_len(), 4 + 32 + 4);

@@ -24,7 +24,20 @@ use serde::{Deserialize, Serialize};
 
 use crate::schedule::squaredcos_cap_v2_alphas_cumprod;
 
-/// Scheduler settings (UWM: 100 / 10 / clip 1.0 / set_alpha_to_one / offset 0).
+/// What the denoiser predicts (diffusers' `prediction_type`).
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PredictionType {
+    /// The added noise `eps` (UWM, diffusers' default).
+    #[default]
+    Epsilon,
+    /// The clean sample `x0`.
+    Sample,
+    /// `v = sqrt(a_t) eps - sqrt(1 - a_t) x0` (Salimans & Ho 2022).
+    VPrediction,
+}
+
+/// Scheduler settings (UWM: 100 / 10 / clip 1.0 / set_alpha_to_one / offset 0 / epsilon).
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct DdimConfig {
     pub num_train_steps: usize,
@@ -33,6 +46,9 @@ pub struct DdimConfig {
     pub clip_sample: Option<f64>,
     pub set_alpha_to_one: bool,
     pub steps_offset: usize,
+    /// Missing in configs written before the field existed: epsilon, as UWM.
+    #[serde(default)]
+    pub prediction_type: PredictionType,
 }
 
 impl DdimConfig {
@@ -44,6 +60,7 @@ impl DdimConfig {
             clip_sample: Some(1.0),
             set_alpha_to_one: true,
             steps_offset: 0,
+            prediction_type: PredictionType::Epsilon,
         }
     }
 }
@@ -135,15 +152,44 @@ impl Ddim {
         Ok((a_t, self.alpha_prev(t)))
     }
 
-    /// One DDIM step (eta = 0) from `sample` at timestep `t` given the predicted noise `eps`.
-    pub fn step(&self, eps: &Tensor, t: usize, sample: &Tensor) -> Result<Tensor> {
+    /// One DDIM step (eta = 0) from `sample` at timestep `t` given the model output (noise,
+    /// clean sample or v, per `prediction_type`; diffusers `DDIMScheduler.step`: `eps` is
+    /// derived before `x0` is clipped).
+    pub fn step(&self, model_output: &Tensor, t: usize, sample: &Tensor) -> Result<Tensor> {
         let (a_t, a_prev) = self.step_alphas(t)?;
-        let x0 = ((sample - (eps * (1.0 - a_t).sqrt())?)? * (1.0 / a_t.sqrt()))?;
+        let (sa, sb) = (a_t.sqrt(), (1.0 - a_t).sqrt());
+        let (x0, eps) = match self.cfg.prediction_type {
+            PredictionType::Epsilon => (
+                ((sample - (model_output * sb)?)? * (1.0 / sa))?,
+                model_output.clone(),
+            ),
+            PredictionType::Sample => (
+                model_output.clone(),
+                ((sample - (model_output * sa)?)? * (1.0 / sb))?,
+            ),
+            PredictionType::VPrediction => (
+                ((sample * sa)? - (model_output * sb)?)?,
+                ((model_output * sa)? + (sample * sb)?)?,
+            ),
+        };
         let x0 = match self.cfg.clip_sample {
             Some(r) => x0.clamp(-r, r)?,
             None => x0,
         };
         (x0 * a_prev.sqrt())? + (eps * (1.0 - a_prev).sqrt())?
+    }
+
+    /// The training target of a denoiser that saw `add_noise(x0, noise, t)`, per
+    /// `prediction_type`: `noise`, `x0`, or `sqrt(a_t) noise - sqrt(1 - a_t) x0`.
+    pub fn training_target(&self, x0: &Tensor, noise: &Tensor, t: &[usize]) -> Result<Tensor> {
+        match self.cfg.prediction_type {
+            PredictionType::Epsilon => Ok(noise.clone()),
+            PredictionType::Sample => Ok(x0.clone()),
+            PredictionType::VPrediction => {
+                let (sa, sb) = self.noise_coefficients(t, x0.rank(), x0.dtype(), x0.device())?;
+                noise.broadcast_mul(&sa)? - x0.broadcast_mul(&sb)?
+            }
+        }
     }
 
     /// diffusers `add_noise`: `sqrt(a_t) x0 + sqrt(1 - a_t) noise`, one timestep per batch row.
@@ -188,6 +234,45 @@ impl Ddim {
 mod tests {
     use super::*;
     use candle_core::{DType, Device, Var};
+
+    /// A perfect denoiser gives the same step whatever it predicts: the exact noise, the exact
+    /// clean sample or the exact v of a sample built with `add_noise`.
+    #[test]
+    fn prediction_types_agree_on_an_exact_model_output() -> anyhow::Result<()> {
+        let dev = Device::Cpu;
+        let x0 = Tensor::new(&[[0.3f64, -0.7, 0.1], [0.9, 0.0, -0.2]], &dev)?;
+        let noise = Tensor::new(&[[1.1f64, -0.4, 0.6], [-1.3, 0.2, 0.5]], &dev)?;
+        let t = [70usize, 70];
+        let mut steps = Vec::new();
+        for p in [
+            PredictionType::Epsilon,
+            PredictionType::Sample,
+            PredictionType::VPrediction,
+        ] {
+            let d = Ddim::new(DdimConfig {
+                prediction_type: p,
+                ..DdimConfig::uwm()
+            })?;
+            let xt = d.add_noise(&x0, &noise, &t)?;
+            let target = d.training_target(&x0, &noise, &t)?;
+            steps.push(d.step(&target, 70, &xt)?.flatten_all()?.to_vec1::<f64>()?);
+        }
+        for s in &steps[1..] {
+            for (a, b) in s.iter().zip(&steps[0]) {
+                assert!((a - b).abs() < 1e-7, "{s:?} vs {:?}", steps[0]);
+            }
+        }
+        // The step lands at add_noise(x0, noise, 60) (eta = 0 keeps the same noise).
+        let d = Ddim::uwm();
+        let at60 = d
+            .add_noise(&x0, &noise, &[60, 60])?
+            .flatten_all()?
+            .to_vec1::<f64>()?;
+        for (a, b) in steps[0].iter().zip(&at60) {
+            assert!((a - b).abs() < 1e-6);
+        }
+        Ok(())
+    }
 
     #[test]
     fn uwm_timesteps_are_leading_spacing() {

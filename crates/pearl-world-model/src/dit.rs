@@ -130,6 +130,8 @@ pub struct DualNoisePredictionNet {
     patch_w: Tensor, // Conv3d weight (D, C, pf, ph, pw)
     patch_b: Tensor,
     patch_decoder: FrozenAwareLinear,
+    /// `latent_condition` only: the current-frame latent's patch embedding.
+    cond_patch: Option<FrozenAwareLinear>,
     action_encoder: MishMlp,
     action_decoder: MishMlp,
     timestep_proj: MishMlp,
@@ -157,6 +159,19 @@ impl DualNoisePredictionNet {
             .pp("patch_encoder")
             .get_with_hints(d, "bias", Init::Const(0.0))?;
         let patch_decoder = lin(d, cfg.patch_dim(), true, vpe.pp("patch_decoder"))?;
+        // Initialised like the adaLN modulations: zero under `adaln_zero_init` (the untrained
+        // branch then leaves the DiT as it was, as ControlNet's zero convolutions do),
+        // N(0, 0.02^2) otherwise.
+        let cond_patch = match (cfg.latent_condition, cfg.adaln_zero_init) {
+            (false, _) => None,
+            (true, true) => Some(FrozenAwareLinear(Linear::zeros(
+                cfg.patch_dim(),
+                d,
+                false,
+                vpe.pp("cond_encoder"),
+            )?)),
+            (true, false) => Some(lin(cfg.patch_dim(), d, false, vpe.pp("cond_encoder"))?),
+        };
         let hidden = cfg.action_dim.max(d) * cfg.mlp_ratio;
         let action_encoder = MishMlp::new(cfg.action_dim, hidden, d, vb.pp("action_encoder"))?;
         let action_decoder = MishMlp::new(d, hidden, cfg.action_dim, vb.pp("action_decoder"))?;
@@ -185,6 +200,7 @@ impl DualNoisePredictionNet {
             patch_w,
             patch_b,
             patch_decoder,
+            cond_patch,
             action_encoder,
             action_decoder,
             timestep_proj,
@@ -229,6 +245,31 @@ impl DualNoisePredictionNet {
         frozen_matmul_t(&p, &w)?.broadcast_add(&self.patch_b)
     }
 
+    /// Split a condition `[global | latent]` (B, cond_dim) into the AdaLN part (B,
+    /// global_cond_dim) and the current-frame tokens to add to the observation tokens
+    /// (B, N_obs, D; `None` unless `latent_condition`).
+    pub fn split_condition(&self, cond: &Tensor) -> Result<(Tensor, Option<Tensor>)> {
+        let g = self.cfg.global_cond_dim();
+        let (b, width) = cond.dims2()?;
+        if width != self.cfg.cond_dim() {
+            candle_core::bail!(
+                "condition width {width} != cond_dim {}",
+                self.cfg.cond_dim()
+            );
+        }
+        let Some(cond_patch) = &self.cond_patch else {
+            return Ok((cond.clone(), None));
+        };
+        let [v, c, f, h, w] = self.cfg.latent_shape();
+        let lat = cond
+            .narrow(1, g, self.cfg.latent_cond_dim())?
+            .reshape(vec![b, v, c, 1, h, w])?;
+        // The one current frame stands for every future frame of its patch column.
+        let lat = Tensor::cat(&vec![lat; f], 3)?;
+        let tokens = cond_patch.forward(&patchify(&lat, self.cfg.patch)?)?;
+        Ok((cond.narrow(1, 0, g)?, Some(tokens)))
+    }
+
     /// Run the transformer on embedded action and observation tokens; `cond` is the full AdaLN
     /// input `[global_cond | temb]` (B, adaln_dim). Returns the head output for all tokens.
     pub fn transformer(
@@ -270,7 +311,8 @@ impl DualNoisePredictionNet {
     }
 
     /// Full UWM `forward(global_cond, action, action_t, next_obs, next_obs_t)` ->
-    /// `(action_noise_pred, next_obs_noise_pred)`.
+    /// `(action_noise_pred, next_obs_noise_pred)`; `global_cond` is the whole condition
+    /// `[global | latent]` (see [`Self::split_condition`]).
     pub fn forward(
         &self,
         global_cond: &Tensor,
@@ -286,13 +328,13 @@ impl DualNoisePredictionNet {
             global_cond.dtype(),
             global_cond.device(),
         )?;
-        let cond = Tensor::cat(&[global_cond, &temb], D::Minus1)?;
-        let out = self.transformer(
-            &self.embed_action(action)?,
-            &self.embed_obs(next_obs)?,
-            &cond,
-            train,
-        )?;
+        let (global, cond_tok) = self.split_condition(global_cond)?;
+        let cond = Tensor::cat(&[&global, &temb], D::Minus1)?;
+        let mut obs_tok = self.embed_obs(next_obs)?;
+        if let Some(t) = cond_tok {
+            obs_tok = (obs_tok + t)?;
+        }
+        let out = self.transformer(&self.embed_action(action)?, &obs_tok, &cond, train)?;
         Ok((self.decode_action(&out)?, self.decode_obs(&out)?))
     }
 }

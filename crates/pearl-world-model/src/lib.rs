@@ -13,7 +13,7 @@ pub mod uwm;
 pub mod vae;
 
 pub use config::{CodecConfig, ObsEncoderConfig, SmallVaeConfig, UwmConfig};
-pub use ddim::{Ddim, DdimConfig};
+pub use ddim::{Ddim, DdimConfig, PredictionType};
 pub use meta::ShapeRecorder;
 pub use patch::{patchify, unpatchify};
 pub use schedule::{squaredcos_cap_v2_alphas_cumprod, squaredcos_cap_v2_betas};

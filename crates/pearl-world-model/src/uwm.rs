@@ -222,7 +222,28 @@ impl<C: LatentCodec> Uwm<C> {
         if x.dim(2)? != n || x.dim(3)? != n {
             candle_core::bail!("preprocessed frames must be {n} x {n}, got {:?}", x.dims());
         }
-        self.image_features(&x)?.reshape((b, self.cfg.cond_dim()))
+        self.condition(b, &x)
+    }
+
+    /// The condition `[ResNet features | current-frame latents]` of (B*V*F, 3, n, n) images at
+    /// the ResNet's input size (the latent block only with `latent_condition`: the codec's
+    /// posterior mean of each view's last frame, ordered (view, C, h, w)).
+    fn condition(&self, b: usize, x: &Tensor) -> Result<Tensor> {
+        let global = self
+            .image_features(x)?
+            .reshape((b, self.cfg.global_cond_dim()))?;
+        if !self.cfg.latent_condition {
+            return Ok(global);
+        }
+        let (v, f) = (self.cfg.num_views, self.cfg.num_frames);
+        let (n1, n2) = (x.dim(2)?, x.dim(3)?);
+        let last = x
+            .reshape(vec![b, v, f, 3, n1, n2])?
+            .narrow(2, f - 1, 1)?
+            .reshape((b * v, 3, n1, n2))?;
+        let z = self.codec.encode(&last.to_dtype(self.dtype)?)?;
+        let latent = z.reshape((b, self.cfg.latent_cond_dim()))?;
+        Tensor::cat(&[&global, &latent], 1)
     }
 
     /// UWM's eval transform (resize, centre crop) on (N, 3, S, S) renders.
@@ -257,27 +278,32 @@ impl<C: LatentCodec> Uwm<C> {
             .contiguous()
     }
 
-    /// One noise prediction for the observation latent, the action tokens given.
+    /// One denoiser output (per `prediction_type`) for the observation latent, the action tokens and the split
+    /// condition (`global`, current-frame tokens) given.
+    #[allow(clippy::too_many_arguments)]
     fn predict_obs_eps(
         &self,
-        cond: &Tensor,
+        global: &Tensor,
+        cond_tok: Option<&Tensor>,
         action_tok: &Tensor,
         x: &Tensor,
         t_a: usize,
         t_o: usize,
         train: bool,
     ) -> Result<Tensor> {
-        let b = cond.dim(0)?;
+        let b = global.dim(0)?;
         let temb = self.net.timestep_embedding(
             &vec![t_a as f64; b],
             &vec![t_o as f64; b],
             self.dtype,
             &self.device,
         )?;
-        let c = Tensor::cat(&[cond, &temb], D::Minus1)?;
-        let out = self
-            .net
-            .transformer(action_tok, &self.net.embed_obs(x)?, &c, train)?;
+        let c = Tensor::cat(&[global, &temb], D::Minus1)?;
+        let mut obs_tok = self.net.embed_obs(x)?;
+        if let Some(t) = cond_tok {
+            obs_tok = (obs_tok + t)?;
+        }
+        let out = self.net.transformer(action_tok, &obs_tok, &c, train)?;
         self.net.decode_obs(&out)
     }
 
@@ -289,8 +315,9 @@ impl<C: LatentCodec> Uwm<C> {
         Ok(b)
     }
 
-    /// Paper Sec. 4.1 / UWM post-training on action-free video (`t_a -> T`): epsilon-prediction
-    /// MSE on next-observation latents with the action timestep fixed at `T - 1` (UWM's value
+    /// Paper Sec. 4.1 / UWM post-training on action-free video (`t_a -> T`): the denoiser's MSE
+    /// (against noise, UWM's epsilon, or the target of the scheduler's `prediction_type`) on
+    /// next-observation latents with the action timestep fixed at `T - 1` (UWM's value
     /// for samples without actions, `action_t[~action_mask] = num_train_steps - 1`; the action
     /// input is `add_noise(0, action_noise, T - 1)` as UWM's video datasets give zero actions),
     /// independent per-sample observation timesteps `t_obs`.
@@ -331,8 +358,14 @@ impl<C: LatentCodec> Uwm<C> {
         let (a_pred, o_pred) =
             self.net
                 .forward(cond, &noisy_action, &taf, &noisy_obs, &tof, train)?;
-        let dynamics = (o_pred - obs_noise)?.sqr()?.mean_all()?;
-        let action = (a_pred - action_noise)?.sqr()?.mean_all()?;
+        let o_target = self
+            .ddim
+            .training_target(next_obs_latent, obs_noise, t_obs)?;
+        let a_target = self
+            .ddim
+            .training_target(&action_noise.zeros_like()?, action_noise, &ta)?;
+        let dynamics = (o_pred - o_target)?.sqr()?.mean_all()?;
+        let action = (a_pred - a_target)?.sqr()?.mean_all()?;
         Ok((dynamics, action))
     }
 
@@ -372,11 +405,19 @@ impl<C: LatentCodec> Uwm<C> {
         t_max: usize,
         train: bool,
     ) -> Result<Tensor> {
-        let cond = cond.to_dtype(self.dtype)?;
+        let (global, cond_tok) = self.net.split_condition(&cond.to_dtype(self.dtype)?)?;
         let action = noise.action.to_device(&self.device)?.to_dtype(self.dtype)?;
         let action_tok = self.net.embed_action(&action)?;
         for &t in self.ddim.timesteps().iter().filter(|&&t| t <= t_max) {
-            let eps = self.predict_obs_eps(&cond, &action_tok, &x, noise.action_t, t, train)?;
+            let eps = self.predict_obs_eps(
+                &global,
+                cond_tok.as_ref(),
+                &action_tok,
+                &x,
+                noise.action_t,
+                t,
+                train,
+            )?;
             x = self.ddim.step(&eps, t, &x)?;
         }
         Ok(x)
@@ -407,8 +448,7 @@ impl<C: LatentCodec> LatentWorldModel for Uwm<C> {
     /// for the trait; random crop / colour jitter of UWM's training transform are not applied).
     fn encode_condition(&self, obs_window: &Tensor, _train: bool) -> Result<Tensor> {
         let (b, x) = self.flatten_window(obs_window)?;
-        self.image_features(&self.transform(&x)?)?
-            .reshape((b, self.cfg.cond_dim()))
+        self.condition(b, &self.transform(&x)?)
     }
 
     /// UWM `sample_marginal_next_obs` with a fixed noise template: the action input is the

@@ -21,7 +21,8 @@ fn dit_forward_matches_uwm_pytorch() -> anyhow::Result<()> {
     cfg.num_heads = 2;
     cfg.num_registers = 2;
     cfg.obs_encoder.embed_dim = 6; // 2 views x 2 frames x 6 = global_cond_dim 24
-                                   // The fixture's latent geometry: 8 x 8 per frame (an 8x codec at 64 px).
+    cfg.latent_condition = false; // UWM's DiT has no current-frame branch
+                                  // The fixture's latent geometry: 8 x 8 per frame (an 8x codec at 64 px).
     if let pearl_world_model::CodecConfig::Small(c) = &mut cfg.codec {
         c.widths = vec![32, 64, 64, 64];
     }

@@ -197,6 +197,36 @@ fn small_vae_reconstruction_loss_decreases() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `latent_condition`: the condition's latent block is the codec's posterior mean of each
+/// view's last window frame; the zero-initialised branch leaves the rollout unchanged until it
+/// is trained, and then the rollout follows the current frame.
+#[test]
+fn latent_condition_is_the_last_frame_latent_and_steers_the_rollout() -> anyhow::Result<()> {
+    let cfg = UwmConfig::small(4);
+    let dev = Device::Cpu;
+    let store = ParamStore::all_trainable(5);
+    let m = Uwm::small(&cfg, store.vb(DType::F32, &dev))?;
+    let obs = Rng::new(1).rand((2, 2, 2, 3, 64, 64), 0.0, 1.0, DType::F32, &dev)?;
+    let q = m.encode_condition(&obs, false)?;
+    let g = cfg.global_cond_dim();
+    let last = obs.narrow(2, 1, 1)?.reshape((4, 3, 64, 64))?;
+    let z = pearl_world_model::LatentCodec::encode(m.codec(), &last)?.reshape((2, 2048))?;
+    assert!(max_abs(&(q.narrow(1, g, 2048)? - &z)?)? < 1e-6);
+    // Only the latent block changes: the rollout follows it; with the branch zeroed it does not.
+    let q_other = Tensor::cat(&[q.narrow(1, 0, g)?, (q.narrow(1, g, 2048)? + 1.0)?], 1)?;
+    let noise = m.rollout_noise(2, &mut Rng::new(2))?;
+    let diff = || -> anyhow::Result<f64> {
+        max_abs(&(m.imagine(&q, &noise, false)? - m.imagine(&q_other, &noise, false)?)?)
+    };
+    assert!(diff()? > 1e-4);
+    let w = "noise_pred_net.obs_patchifier.cond_encoder.weight";
+    store.set_var(w, &Tensor::zeros((128, 128), DType::F32, &dev)?)?;
+    assert_eq!(diff()?, 0.0);
+    // The paper preset has no latent block.
+    assert_eq!(UwmConfig::paper().cond_dim(), 3072);
+    Ok(())
+}
+
 #[test]
 fn condition_window_decode_and_autoregressive_reconditioning() -> anyhow::Result<()> {
     let cfg = UwmConfig::small(4);
@@ -204,7 +234,7 @@ fn condition_window_decode_and_autoregressive_reconditioning() -> anyhow::Result
     let dev = Device::Cpu;
     let obs = Rng::new(1).rand((2, 4, 3, 64, 64), 0.0, 1.0, DType::F32, &dev)?;
     let q = m.encode_condition(&obs, false)?;
-    assert_eq!(q.dims(), &[2, 256]);
+    assert_eq!(q.dims(), &[2, 256 + 2048]);
     let q6 = m.encode_condition(&obs.reshape(vec![2, 2, 2, 3, 64, 64])?, false)?;
     assert_eq!(max_abs(&(&q - &q6)?)?, 0.0);
     // Features are ordered (view, frame): swapping the frames of view 0 permutes chunks 0 and 1.

@@ -179,6 +179,10 @@ pub fn run(a: TrainRewardArgs) -> anyhow::Result<()> {
                 for (name, seqs) in &val_sets {
                     let (p, s) = held_out(&scorer, seqs)?;
                     row.push((format!("val/{name}_progress_mse"), p));
+                    row.push((
+                        format!("val/{name}_progress_const_mse"),
+                        pearl_rl::learned::constant_progress_mse(seqs),
+                    ));
                     row.push((format!("val/{name}_success_bce"), s));
                 }
             }
