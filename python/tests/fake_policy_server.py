@@ -1,6 +1,7 @@
 """A tiny openpi-protocol policy server for tests (stands in for the Rust `pearl serve`).
 
-Speaks the wire format of ANCHORS section 4: one binary msgpack metadata frame on connect,
+Speaks openpi's websocket wire format (openpi `serving/websocket_policy_server.py` and
+`openpi_client/msgpack_numpy.py`; `docs/serving.md`): one binary msgpack metadata frame on connect,
 then strictly request -> reply; arrays as openpi_client.msgpack_numpy maps. It returns a
 deterministic action chunk computed from the request (so tests can check what was sent).
 """

@@ -62,19 +62,82 @@ fn act_prints_an_h_step_chunk() {
     assert_eq!(a.len(), 8);
     assert!(a.iter().all(|r| r.as_array().map(|x| x.len()) == Some(7)));
     assert_eq!(v["k"], 2);
+    // `--random-init` and `--synthetic-obs` are the defaults.
     let again = json_of(&[
-        "act",
-        "--preset",
-        "small",
-        "--random-init",
-        "--seed",
-        "3",
-        "--k",
-        "2",
-        "--synthetic-obs",
-        "--json",
+        "act", "--preset", "small", "--seed", "3", "--k", "2", "--json",
     ]);
     assert_eq!(v, again, "same seed, same output");
+}
+
+/// A small checkpoint as a supervised run leaves it (config, weights, manifest, tokenizer,
+/// statistics), 4-D actions and 3-D state.
+fn make_checkpoint(dir: &std::path::Path) -> anyhow::Result<()> {
+    use candle_core::{DType, Device};
+    use pearl_model::checkpoint::{self, FrozenSources, Manifest, STATS_FILE, TOKENIZER_FILE};
+    std::fs::create_dir_all(dir)?;
+    let tok_path = dir.join(TOKENIZER_FILE);
+    let tasks = ["pick up the object".to_string()];
+    pearl_data::tokenize::build_word_level(
+        &tasks,
+        &pearl_data::tokenize::openvla_prompt("{instruction}"),
+        &tok_path,
+    )?;
+    let tok = pearl_data::PromptTokenizer::word_level(&tok_path)?;
+    let mut cfg = pearl_model::PearlConfig::small()
+        .with_dims(4, 3)
+        .with_vocab(tok.vocab_size());
+    cfg.backbone.llm.num_hidden_layers = 1;
+    cfg.backbone.llm.bos_token_id = tok.bos_id_or(cfg.backbone.llm.bos_token_id);
+    let store = pearl_nn::store::ParamStore::new(5, pearl_model::params::trainable_sft);
+    let _policy = pearl_model::PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+    let manifest = Manifest::new(
+        3,
+        FrozenSources {
+            init_seed: 5,
+            ..Default::default()
+        },
+    );
+    checkpoint::save(dir, &cfg, &store, &manifest)?;
+    let stats = serde_json::json!({ "pearl": {
+        "action": { "q01": [-1.0, -1.0, -1.0, -1.0], "q99": [1.0, 1.0, 1.0, 1.0] },
+        "proprio": { "q01": [-1.0, -1.0, -1.0], "q99": [1.0, 1.0, 1.0] },
+    }});
+    std::fs::write(dir.join(STATS_FILE), stats.to_string())?;
+    Ok(())
+}
+
+#[test]
+fn info_and_act_read_a_checkpoint() -> anyhow::Result<()> {
+    let tmp = tempfile::tempdir()?;
+    make_checkpoint(&tmp.path().join("checkpoint"))?;
+    let run = tmp.path().to_str().unwrap();
+    let v = json_of(&["info", "--checkpoint", run, "--json"]);
+    assert_eq!(v["checkpoint"]["step"], 3);
+    assert_eq!(v["action_dim"], 4);
+    assert_eq!(v["proprio_dim"], 3);
+    assert_eq!(v["preset"], "small");
+    let a = json_of(&["act", "--checkpoint", run, "--k", "1", "--json"]);
+    let rows = a["actions"].as_array().expect("actions");
+    assert_eq!(rows.len(), 8);
+    assert!(rows
+        .iter()
+        .all(|r| r.as_array().map(|x| x.len()) == Some(4)));
+    assert_eq!(a["k"], 1);
+    assert_eq!(
+        a,
+        json_of(&["act", "--checkpoint", run, "--k", "1", "--json"])
+    );
+    // A directory that is no checkpoint is an error, not a panic.
+    let out = pearl()
+        .args([
+            "info",
+            "--checkpoint",
+            tmp.path().join("nope").to_str().unwrap(),
+        ])
+        .output()?;
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("nope"));
+    Ok(())
 }
 
 struct Server(Child);

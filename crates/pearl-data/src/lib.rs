@@ -91,6 +91,36 @@ pub fn oft_statistics_json(
     ))
 }
 
+/// An action mask written `1,1,1,1,1,1,0` (or `true` / `false`, `t` / `f`).
+pub fn parse_action_mask(s: &str) -> Result<Vec<bool>> {
+    s.split(',')
+        .map(|t| match t.trim() {
+            "1" | "true" | "t" => Ok(true),
+            "0" | "false" | "f" => Ok(false),
+            x => anyhow::bail!("mask entry `{x}` is not 1/0/true/false"),
+        })
+        .collect()
+}
+
+/// Write [`oft_statistics_json`] of `ds`, named after the dataset's directory, to `path`.
+pub fn write_oft_statistics(
+    ds: &LeRobotDataset,
+    path: &std::path::Path,
+    action_key: &str,
+    state_key: &str,
+    mask: Option<Vec<bool>>,
+) -> Result<()> {
+    use anyhow::Context as _;
+    let name = ds
+        .root()
+        .file_name()
+        .map(|s| s.to_string_lossy().to_string())
+        .unwrap_or_else(|| "dataset".into());
+    let v = oft_statistics_json(ds, &name, action_key, state_key, mask)?;
+    std::fs::write(path, serde_json::to_string_pretty(&v)?)
+        .with_context(|| format!("cannot write {}", path.display()))
+}
+
 /// Normalisers from OFT-style global statistics: `(proprio, action)`; the action mask defaults
 /// to [`default_action_mask`].
 pub fn normalizers(

@@ -2,10 +2,17 @@
 //! - `config.json`: the `PearlConfig`;
 //! - `model.safetensors`: the trainable weights (LoRA adapters, PearlVLA modules);
 //! - `pearl.json`: the manifest: where the frozen parts come from (a pretrained backbone
-//!   safetensors file or the seed that initialised it; the world-model checkpoint), the step;
+//!   safetensors file or the seed that initialised it; the world-model weights), the step;
+//! - `world_model/`: the frozen world-model weights (`world_model.safetensors`, VAE included)
+//!   and the `config.json` of the run that trained them, hard-linked (copied where a link is
+//!   impossible) from their source when the checkpoint is saved, so that the directory is
+//!   self-contained: it can be moved or copied, and the world-model run deleted;
 //! - room for `dataset_statistics.json` and `tokenizer.json`, written by the trainer.
 //!
-//! Loading refuses a config that does not match and names any missing tensor.
+//! Frozen paths in the manifest are relative to the checkpoint directory (format
+//! `pearl-checkpoint-v2`); checkpoints written before (`pearl-checkpoint-v1`) hold absolute
+//! paths to the world-model run, which still load while that file exists. Loading refuses a
+//! config that does not match, names a missing frozen file and any missing tensor.
 
 use std::path::{Path, PathBuf};
 
@@ -24,6 +31,12 @@ pub const WEIGHTS_FILE: &str = "model.safetensors";
 pub const MANIFEST_FILE: &str = "pearl.json";
 pub const STATS_FILE: &str = "dataset_statistics.json";
 pub const TOKENIZER_FILE: &str = "tokenizer.json";
+/// Directory (inside a checkpoint) holding the frozen world model's weights and config.
+pub const FROZEN_WORLD_MODEL_DIR: &str = "world_model";
+/// The frozen world-model weights inside [`FROZEN_WORLD_MODEL_DIR`].
+pub const FROZEN_WORLD_MODEL_FILE: &str = "world_model.safetensors";
+/// The manifest format this crate writes.
+pub const MANIFEST_FORMAT: &str = "pearl-checkpoint-v2";
 
 /// Where the frozen weights come from.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -31,6 +44,9 @@ pub struct FrozenSources {
     /// Pretrained backbone safetensors (OpenVLA names). `None`: initialised from `init_seed`.
     pub backbone: Vec<PathBuf>,
     /// World-model weights (`world_model.` names, VAE included). `None`: from `init_seed`.
+    /// In a saved manifest: relative to the checkpoint directory (an absolute path in
+    /// checkpoints written before the weights were embedded); in [`Loaded::manifest`]:
+    /// resolved.
     pub world_model: Option<PathBuf>,
     /// Seed of every parameter not loaded from a file.
     pub init_seed: u64,
@@ -46,7 +62,7 @@ pub struct Manifest {
 impl Manifest {
     pub fn new(step: usize, frozen: FrozenSources) -> Self {
         Self {
-            format: "pearl-checkpoint-v1".into(),
+            format: MANIFEST_FORMAT.into(),
             step,
             frozen,
         }
@@ -85,7 +101,10 @@ pub fn resolve_dir(path: &Path) -> PathBuf {
     }
 }
 
-/// Save `weights` (the `model.safetensors` content), config and manifest into `dir`.
+/// Save `weights` (the `model.safetensors` content), config and manifest into `dir`. The
+/// frozen world-model file the manifest names (a path as [`Loaded::manifest`] or a training
+/// stage gives it) is embedded into `dir` ([`embed_frozen`]) and the manifest written with the
+/// path relative to `dir`.
 pub fn save_weights(
     dir: &Path,
     cfg: &PearlConfig,
@@ -93,13 +112,89 @@ pub fn save_weights(
     manifest: &Manifest,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir)?;
+    let mut manifest = manifest.clone();
+    manifest.format = MANIFEST_FORMAT.into();
+    manifest.frozen = embed_frozen(dir, &manifest.frozen)?;
     save_tensors_atomic(&dir.join(WEIGHTS_FILE), weights)?;
     write_bytes_atomic(&dir.join(CONFIG_FILE), cfg.to_json()?.as_bytes())?;
     write_bytes_atomic(
         &dir.join(MANIFEST_FILE),
-        serde_json::to_string_pretty(manifest)?.as_bytes(),
+        serde_json::to_string_pretty(&manifest)?.as_bytes(),
     )?;
     Ok(())
+}
+
+/// Hard-link `src` to `dst` (replacing `dst`), or copy it where a link is impossible (another
+/// file system, a file system without links).
+pub fn link_or_copy(src: &Path, dst: &Path) -> anyhow::Result<()> {
+    if dst.exists() {
+        std::fs::remove_file(dst)
+            .map_err(|e| anyhow::anyhow!("cannot replace {}: {e}", dst.display()))?;
+    }
+    if std::fs::hard_link(src, dst).is_err() {
+        std::fs::copy(src, dst).map_err(|e| {
+            anyhow::anyhow!("cannot copy {} to {}: {e}", src.display(), dst.display())
+        })?;
+    }
+    Ok(())
+}
+
+/// Put the frozen world model of `frozen` into `dir/`[`FROZEN_WORLD_MODEL_DIR`]: its weights
+/// and, when there is one beside them, the `config.json` of the run that trained them (both
+/// hard-linked, copied where a link is impossible). Returns the sources with the world-model
+/// path relative to `dir`. Backbone files stay referenced by path (a pretrained 7B backbone is
+/// not copied into every checkpoint).
+pub fn embed_frozen(dir: &Path, frozen: &FrozenSources) -> anyhow::Result<FrozenSources> {
+    let mut out = frozen.clone();
+    let Some(src) = &frozen.world_model else {
+        return Ok(out);
+    };
+    let rel = Path::new(FROZEN_WORLD_MODEL_DIR).join(FROZEN_WORLD_MODEL_FILE);
+    let dst = dir.join(&rel);
+    if !src.is_file() {
+        anyhow::bail!(
+            "cannot embed the frozen world model into {}: {} is missing",
+            dir.display(),
+            src.display()
+        );
+    }
+    let same = matches!(
+        (std::fs::canonicalize(src), std::fs::canonicalize(&dst)),
+        (Ok(a), Ok(b)) if a == b
+    );
+    if !same {
+        std::fs::create_dir_all(dst.parent().unwrap_or(dir))?;
+        link_or_copy(src, &dst)?;
+        let cfg = src.with_file_name(CONFIG_FILE);
+        if cfg.is_file() {
+            link_or_copy(&cfg, &dst.with_file_name(CONFIG_FILE))?;
+        }
+    }
+    out.world_model = Some(rel);
+    Ok(out)
+}
+
+/// A frozen file the manifest of checkpoint `dir` names, resolved (relative paths against
+/// `dir`); the error names the missing file.
+fn resolve_frozen(dir: &Path, path: &Path, what: &str) -> anyhow::Result<PathBuf> {
+    let p = if path.is_absolute() {
+        path.to_path_buf()
+    } else {
+        dir.join(path)
+    };
+    if !p.is_file() {
+        anyhow::bail!(
+            "checkpoint {}: the frozen {what} weights {} named in {MANIFEST_FILE} are missing{}",
+            dir.display(),
+            p.display(),
+            if path.is_absolute() {
+                " (a checkpoint written before the frozen weights were embedded points at the run that trained them: restore that file there)"
+            } else {
+                ""
+            }
+        );
+    }
+    Ok(p)
 }
 
 pub fn read_config(dir: &Path) -> anyhow::Result<PearlConfig> {
@@ -198,7 +293,19 @@ pub fn load(
     if let Some(e) = expected {
         check_config(&cfg, e, dir)?;
     }
-    let manifest = read_manifest(dir)?;
+    let mut manifest = read_manifest(dir)?;
+    manifest.frozen.backbone = manifest
+        .frozen
+        .backbone
+        .iter()
+        .map(|f| resolve_frozen(dir, f, "backbone"))
+        .collect::<anyhow::Result<_>>()?;
+    manifest.frozen.world_model = manifest
+        .frozen
+        .world_model
+        .as_deref()
+        .map(|f| resolve_frozen(dir, f, "world-model"))
+        .transpose()?;
     let store = ParamStore::new(manifest.frozen.init_seed, trainable);
     for f in &manifest.frozen.backbone {
         store.load_safetensors(f, "", dev)?;
@@ -211,11 +318,8 @@ pub fn load(
     let policy = PearlPolicy::new(&cfg, store.vb(dtype, dev))?;
     let src = weights.display().to_string();
     store.require_loaded(crate::params::sft_rule(&cfg), &src)?;
-    if manifest.frozen.world_model.is_some() {
-        store.require_loaded(
-            |n| n.starts_with("world_model."),
-            "the world-model checkpoint",
-        )?;
+    if let Some(f) = &manifest.frozen.world_model {
+        store.require_loaded(|n| n.starts_with("world_model."), &f.display().to_string())?;
     }
     Ok(Loaded {
         cfg,

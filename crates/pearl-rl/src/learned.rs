@@ -1,5 +1,6 @@
 //! `LearnedScorer`: a small in-project progress/success model, the CPU default behind
-//! [`RewardScorer`] where Robometer-4B is not available (ANCHORS §7).
+//! [`RewardScorer`] where Robometer-4B (the reward model the paper's CRG-PRL uses, a 4B VLM
+//! that needs a GPU) is not available.
 //!
 //! Architecture (weights named via `vb.pp`):
 //! - `frame_encoder.conv{i}`: 2x2 stride-2 convs + SiLU over each frame (resized to

@@ -36,3 +36,54 @@ pub use objective::{
 pub use reward::{
     process_reward, reward_beta_index, wm_calls_per_sample, FrameRgb, FrameScores, RewardScorer,
 };
+
+/// The reward scorer a `--scorer` spec names: `learned:RUN_DIR` (a `pearl train-reward` run,
+/// loaded frozen on `dev`) or `robometer:http://HOST:PORT` (a Robometer eval server, which
+/// must answer `/health`).
+pub fn scorer_from_spec(
+    spec: &str,
+    dev: &candle_core::Device,
+) -> anyhow::Result<Box<dyn RewardScorer>> {
+    use anyhow::Context as _;
+    match spec.split_once(':') {
+        Some(("learned", dir)) => Ok(Box::new(learned::LearnedScorer::load(
+            std::path::Path::new(dir),
+            dev,
+        )?)),
+        Some(("robometer", url)) => {
+            let client = robometer::RobometerClient::new(robometer::RobometerConfig {
+                url: url.to_string(),
+                ..robometer::RobometerConfig::default()
+            })?;
+            client
+                .health()
+                .with_context(|| format!("Robometer server at {url} is not answering /health"))?;
+            Ok(Box::new(client))
+        }
+        _ => anyhow::bail!(
+            "--scorer must be `learned:RUN_DIR` or `robometer:http://HOST:PORT`, got `{spec}`"
+        ),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn err(spec: &str) -> String {
+        match scorer_from_spec(spec, &candle_core::Device::Cpu) {
+            Ok(_) => panic!("`{spec}` was accepted"),
+            Err(e) => format!("{e:#}"),
+        }
+    }
+
+    #[test]
+    fn bad_scorer_specs_are_explained() {
+        assert!(err("robometer").contains("learned:RUN_DIR"));
+        assert!(err("magic:foo").contains("learned:RUN_DIR"));
+        assert!(err("learned:/nonexistent/run").contains("scorer_config.json"));
+        assert!(err("robometer:ftp://x").contains("http://"));
+        // Nothing listens on port 9 of localhost: the health check fails with a clear message.
+        assert!(err("robometer:http://127.0.0.1:9").contains("not answering /health"));
+    }
+}

@@ -39,6 +39,12 @@ fn small_config() -> PearlConfig {
 /// output projections randomised, so actions depend on the inputs and the noise), config,
 /// manifest, `tokenizer.json`, `dataset_statistics.json` (non-trivial bounds).
 fn make_checkpoint(dir: &Path) -> anyhow::Result<PearlConfig> {
+    make_checkpoint_with(dir, None)
+}
+
+/// [`make_checkpoint`] with its frozen world model read from `world_model` (a
+/// `world_model.safetensors`), as `pearl train --world-model RUN` saves it.
+fn make_checkpoint_with(dir: &Path, world_model: Option<&Path>) -> anyhow::Result<PearlConfig> {
     let dev = Device::Cpu;
     std::fs::create_dir_all(dir)?;
     let tok_path = dir.join(TOKENIZER_FILE);
@@ -48,6 +54,9 @@ fn make_checkpoint(dir: &Path) -> anyhow::Result<PearlConfig> {
     let mut cfg = small_config().with_vocab(tok.vocab_size());
     cfg.backbone.llm.bos_token_id = tok.bos_id_or(cfg.backbone.llm.bos_token_id);
     let store = ParamStore::new(5, trainable_sft);
+    if let Some(wm) = world_model {
+        store.load_safetensors(wm, "", &dev)?;
+    }
     let _policy = PearlPolicy::new(&cfg, store.vb(DType::F32, &dev))?;
     let mut rng = Rng::new(1);
     for (name, v) in store.vars() {
@@ -59,6 +68,7 @@ fn make_checkpoint(dir: &Path) -> anyhow::Result<PearlConfig> {
         3,
         FrozenSources {
             init_seed: 5,
+            world_model: world_model.map(Path::to_path_buf),
             ..Default::default()
         },
     );
@@ -167,6 +177,133 @@ fn acts_deterministically_with_the_configured_chunk_shape() -> anyhow::Result<()
     Ok(())
 }
 
+/// A `train-wm`-like run directory for the config of [`make_checkpoint`]: a world model
+/// initialised from another seed than the policy's (so that it is not what the policy's own
+/// seed would give), `checkpoint/world_model.safetensors` + `checkpoint/config.json`.
+fn make_world_model_run(run: &Path) -> anyhow::Result<std::path::PathBuf> {
+    let dir = run.join("checkpoint");
+    std::fs::create_dir_all(&dir)?;
+    let tok_dir = tempfile::tempdir()?;
+    let tok_path = tok_dir.path().join(TOKENIZER_FILE);
+    build_word_level(
+        &TASKS.map(String::from),
+        &openvla_prompt("{instruction}"),
+        &tok_path,
+    )?;
+    let tok = PromptTokenizer::word_level(&tok_path)?;
+    let cfg = small_config().with_vocab(tok.vocab_size());
+    let store = ParamStore::new(99, trainable_sft);
+    let _policy = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+    let wm: std::collections::HashMap<_, _> = store
+        .frozen()
+        .into_iter()
+        .filter(|(n, _)| n.starts_with("world_model."))
+        .collect();
+    assert!(!wm.is_empty());
+    let file = dir.join("world_model.safetensors");
+    candle_core::safetensors::save(&wm, &file)?;
+    std::fs::write(dir.join("config.json"), cfg.to_json()?)?;
+    Ok(file)
+}
+
+/// New checkpoints carry their frozen world model: moved to another directory, with the
+/// world-model run deleted, one loads and acts as before; a checkpoint written before (the
+/// manifest holding the absolute path of the run's file) still loads while that file exists,
+/// and a missing frozen file is an error that names it.
+#[test]
+fn checkpoints_carry_their_frozen_world_model() -> anyhow::Result<()> {
+    let dev = Device::Cpu;
+    let tmp = tempfile::tempdir()?;
+    let wm_run = tmp.path().join("wm_run");
+    let wm_file = make_world_model_run(&wm_run)?;
+    let run = tmp.path().join("sft");
+    make_checkpoint_with(&run.join("checkpoint"), Some(&wm_file))?;
+    let ckpt = run.join("checkpoint");
+    let embedded = ckpt.join("world_model").join("world_model.safetensors");
+    assert!(embedded.is_file());
+    assert!(ckpt.join("world_model").join("config.json").is_file());
+    let manifest = checkpoint::read_manifest(&ckpt)?;
+    assert_eq!(manifest.format, checkpoint::MANIFEST_FORMAT);
+    assert_eq!(
+        manifest.frozen.world_model.as_deref(),
+        Some(Path::new("world_model/world_model.safetensors")),
+        "the manifest names the embedded file relative to the checkpoint"
+    );
+    let act = |dir: &Path| -> anyhow::Result<Vec<Vec<f32>>> {
+        let p = Policy::from_checkpoint(dir, &dev)?;
+        let m = p.metadata();
+        let obs = p.observation(
+            vec![frame(64, 64, 3); m.cameras.len()],
+            vec![0.5, -0.2, 1.0],
+            TASKS[0],
+        );
+        p.act(&obs)
+    };
+    let before = act(&run)?;
+    // The frozen world model is the run's, not what the policy's seed would initialise.
+    let seed_only = tmp.path().join("seed_only");
+    make_checkpoint(&seed_only)?;
+    assert_ne!(
+        act(&seed_only)?,
+        before,
+        "the embedded world model is not used"
+    );
+
+    // Move the run elsewhere and delete the world-model run.
+    let moved = tmp.path().join("elsewhere").join("sft_moved");
+    std::fs::create_dir_all(moved.parent().unwrap())?;
+    std::fs::rename(&run, &moved)?;
+    std::fs::remove_dir_all(&wm_run)?;
+    assert_eq!(act(&moved)?, before, "a moved checkpoint acts differently");
+
+    // Saving it again (as CRG-PRL does from a loaded checkpoint) embeds it again.
+    let loaded = checkpoint::load(&moved.join("checkpoint"), None, |_| false, DType::F32, &dev)?;
+    let resaved = tmp.path().join("resaved");
+    checkpoint::save_weights(
+        &resaved,
+        &loaded.cfg,
+        &checkpoint::policy_weights(&loaded.store, &loaded.cfg),
+        &loaded.manifest,
+    )?;
+    for f in [STATS_FILE, TOKENIZER_FILE] {
+        std::fs::copy(moved.join("checkpoint").join(f), resaved.join(f))?;
+    }
+    assert_eq!(act(&resaved)?, before);
+
+    // An old checkpoint: the manifest points at the run's file by absolute path.
+    let old = tmp.path().join("old");
+    copy_dir(&moved.join("checkpoint"), &old)?;
+    let old_wm = tmp
+        .path()
+        .join("old_wm_run")
+        .join("world_model.safetensors");
+    std::fs::create_dir_all(old_wm.parent().unwrap())?;
+    std::fs::copy(embedded_of(&moved), &old_wm)?;
+    let mut m = checkpoint::read_manifest(&old)?;
+    m.format = "pearl-checkpoint-v1".into();
+    m.frozen.world_model = Some(old_wm.clone());
+    std::fs::write(
+        old.join(checkpoint::MANIFEST_FILE),
+        serde_json::to_string_pretty(&m)?,
+    )?;
+    assert_eq!(act(&old)?, before, "an old checkpoint loads as before");
+    std::fs::remove_file(&old_wm)?;
+    let e = err_of(&old);
+    assert!(e.contains(&old_wm.display().to_string()), "{e}");
+
+    // A new checkpoint whose embedded file went missing names it.
+    std::fs::remove_file(embedded_of(&moved))?;
+    let e = err_of(&moved);
+    assert!(e.contains("world_model/world_model.safetensors"), "{e}");
+    Ok(())
+}
+
+fn embedded_of(run: &Path) -> std::path::PathBuf {
+    run.join("checkpoint")
+        .join("world_model")
+        .join("world_model.safetensors")
+}
+
 #[test]
 fn random_init_acts_with_the_configured_shape() -> anyhow::Result<()> {
     let cfg = small_config();
@@ -195,6 +332,9 @@ fn copy_dir(src: &Path, dst: &Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(dst)?;
     for e in std::fs::read_dir(src)? {
         let e = e?;
+        if e.file_type()?.is_dir() {
+            continue; // the embedded frozen world model, where there is one
+        }
         std::fs::copy(e.path(), dst.join(e.file_name()))?;
     }
     Ok(())

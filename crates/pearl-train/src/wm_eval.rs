@@ -60,6 +60,7 @@ pub struct WmEvalReport {
     /// Per view (third-person, wrist): imagined / copy-current MSE.
     pub imagined_mse_per_view: Vec<f64>,
     pub copy_current_mse_per_view: Vec<f64>,
+    pub vae_recon_mse_per_view: Vec<f64>,
     /// `--policy`: RMS change of the imagined latent with another sample's plan, divided by the
     /// change with another sample's anchor (`pearl_model::refine::diagnostics`).
     pub plan_sensitivity: Option<f64>,
@@ -248,9 +249,77 @@ pub fn evaluate(
         denoise_mse: den.mse(),
         imagined_mse_per_view: img.mse_per_view(),
         copy_current_mse_per_view: copy.mse_per_view(),
+        vae_recon_mse_per_view: rec.mse_per_view(),
         plan_sensitivity: (ps.2 > 0).then(|| ps.0 / ps.1.max(1e-12)),
         plan_swap_rms: (ps.2 > 0).then(|| ps.0 / ps.2 as f64),
         anchor_swap_rms: (ps.2 > 0).then(|| ps.1 / ps.2 as f64),
     };
     Ok((report, WmEvalFrames { real, imagined }))
+}
+
+/// `pearl wm-eval` on a finished `train-wm` run.
+#[derive(Clone, Debug)]
+pub struct WmEvalRun {
+    /// The `train-wm` run directory.
+    pub world_model: std::path::PathBuf,
+    /// LeRobot v3 dataset; its held-out episodes (seeded split, as in training) are evaluated.
+    pub dataset: std::path::PathBuf,
+    /// A trained policy (run or checkpoint directory) whose plan sensitivity to report.
+    pub policy: Option<std::path::PathBuf>,
+    pub eval: WmEvalConfig,
+    /// Write `wm_eval.json` and `wm_eval.png` (real | imagined futures) here.
+    pub out: Option<std::path::PathBuf>,
+}
+
+/// [`evaluate`] the world model of `r.world_model` on the held-out episodes of `r.dataset`
+/// (with the plan sensitivity of `r.policy`, which must have been trained on that dataset);
+/// with `r.out`, write `wm_eval.json` and the figure `wm_eval.png` (up to 8 samples) there.
+pub fn run(r: &WmEvalRun) -> anyhow::Result<WmEvalReport> {
+    let dev = candle_core::Device::Cpu;
+    let (cfg, uwm) = crate::stages::world_model::load_world_model(&r.world_model, &dev)?;
+    let mut sa = crate::stages::StageArgs::new(
+        &cfg.preset,
+        r.dataset.clone(),
+        1,
+        r.out.clone().unwrap_or_default(),
+    );
+    sa.seed = r.eval.seed;
+    // setup() writes the statistics / tokenizer it derives; they are not needed afterwards.
+    let artifacts = match &r.out {
+        Some(o) => o.join("artifacts"),
+        None => std::env::temp_dir().join(format!("pearl-wm-eval-{}", std::process::id())),
+    };
+    let data = crate::stages::data::setup(&sa, &artifacts)?;
+    if r.out.is_none() {
+        let _ = std::fs::remove_dir_all(&artifacts);
+    }
+    let policy = match &r.policy {
+        Some(p) => {
+            let dir = pearl_model::checkpoint::resolve_dir(p);
+            let l = pearl_model::checkpoint::load(&dir, None, |_: &str| false, DType::F32, &dev)?;
+            if l.cfg.backbone.llm.vocab_size != data.cfg.backbone.llm.vocab_size {
+                anyhow::bail!(
+                    "policy {} has vocabulary {} but {} gives {}: was it trained on this dataset?",
+                    dir.display(),
+                    l.cfg.backbone.llm.vocab_size,
+                    r.dataset.display(),
+                    data.cfg.backbone.llm.vocab_size
+                );
+            }
+            Some(l.policy)
+        }
+        None => None,
+    };
+    let (report, frames) = evaluate(&uwm, &data, &r.eval, policy.as_ref(), &dev)?;
+    if let Some(out) = &r.out {
+        std::fs::create_dir_all(out)?;
+        pearl_nn::io::write_json_atomic(&out.join("wm_eval.json"), &report)?;
+        let n = frames.real.dim(0)?.min(8);
+        crate::imagery::save_pair_sheet(
+            &frames.real.narrow(0, 0, n)?,
+            &frames.imagined.narrow(0, 0, n)?,
+            &out.join("wm_eval.png"),
+        )?;
+    }
+    Ok(report)
 }

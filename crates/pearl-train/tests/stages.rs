@@ -556,26 +556,123 @@ fn max_diff_any(a: &Snap, b: &Snap) -> anyhow::Result<f32> {
 }
 
 /// The committed world model (`assets/small-world-model`, the quickstart's default) loads with
-/// its measured latent scale and the trained rollout timestep, and imagines finite frames.
+/// its measured latent scale, the trained rollout timestep, x0-prediction and current-frame
+/// conditioning, and its rollout follows the scene it is shown: each of two different windows
+/// is imagined closer to its own last frame than to the other's.
 #[test]
 fn committed_world_model_loads_and_imagines() -> anyhow::Result<()> {
-    use pearl_world_model::LatentWorldModel;
+    use pearl_world_model::{LatentWorldModel, PredictionType};
     let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/small-world-model");
     let (cfg, uwm) = pearl_train::stages::world_model::load_world_model(&dir, &Device::Cpu)?;
-    assert_eq!(cfg.world_model.rollout_action_t, 99);
-    match &cfg.world_model.codec {
+    let wm = &cfg.world_model;
+    assert_eq!(wm.rollout_action_t, 99);
+    assert!(wm.latent_condition);
+    assert_eq!(wm.ddim.prediction_type, PredictionType::Sample);
+    match &wm.codec {
         pearl_world_model::CodecConfig::Small(c) => assert!(c.latent_scale != 1.0),
         other => anyhow::bail!("unexpected codec {other:?}"),
     }
-    let window = Rng::new(0).rand((1, 4, 3, 64, 64), 0.0, 1.0, DType::F32, &Device::Cpu)?;
-    let cond = uwm.encode_condition(&window, false)?;
-    let noise = uwm.rollout_noise(1, &mut Rng::new(1))?;
+    // Two smooth scenes: a horizontal and a vertical colour ramp, repeated over the window.
+    let dev = Device::Cpu;
+    let ramp = Tensor::arange(0f32, 64.0, &dev)?.affine(1.0 / 63.0, 0.0)?;
+    let a = ramp.reshape((1, 1, 64))?.broadcast_as((3, 64, 64))?;
+    let b = ramp.reshape((1, 64, 1))?.broadcast_as((3, 64, 64))?;
+    let b = Tensor::cat(&[&b.narrow(0, 0, 1)?, &(1.0 - b.narrow(0, 1, 2)?)?], 0)?;
+    let window = |x: &Tensor| x.unsqueeze(0)?.broadcast_as((4, 3, 64, 64))?.contiguous();
+    let windows = Tensor::stack(&[window(&a)?, window(&b)?], 0)?;
+    let cond = uwm.encode_condition(&windows, false)?;
+    let noise = uwm.rollout_noise(2, &mut Rng::new(1))?;
     let frames = uwm.decode_frames(&uwm.imagine(&cond, &noise, false)?)?;
-    assert_eq!(frames.dims(), &[1, 2, 2, 3, 64, 64]);
-    assert!(frames
-        .flatten_all()?
-        .to_vec1::<f32>()?
-        .iter()
-        .all(|x| x.is_finite()));
+    assert_eq!(frames.dims(), &[2, 2, 2, 3, 64, 64]);
+    let mse = |x: &Tensor, y: &Tensor| -> anyhow::Result<f32> {
+        Ok(x.broadcast_sub(y)?.sqr()?.mean_all()?.to_scalar::<f32>()?)
+    };
+    let (fa, fb) = (frames.get(0)?, frames.get(1)?);
+    assert!(mse(&fa, &a)? < mse(&fa, &b)?, "window a imagined nearer b");
+    assert!(mse(&fb, &b)? < mse(&fb, &a)?, "window b imagined nearer a");
+    Ok(())
+}
+
+/// `pearl train-reward` on the shared loop: a run stopped at step 2 and resumed (into another
+/// directory) ends with the same scorer as an uninterrupted run, the metrics carry the
+/// held-out keys of both sources (real frames, and the frames the committed world model
+/// imagines), and the finished scorer loads as `pearl rl --scorer learned:RUN_DIR` does.
+#[test]
+fn train_reward_resumes_exactly() -> anyhow::Result<()> {
+    use pearl_train::stages::reward::{train, RewardOptions};
+    use pearl_train::stages::RunSettings;
+    let (tmp, data) = fresh_dataset()?;
+    let wm = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../assets/small-world-model");
+    let o = RewardOptions {
+        batch_size: 4,
+        val_fraction: 0.25,
+        world_model: Some(wm),
+        ..RewardOptions::new(data)
+    };
+    let settings = |out: &Path, steps: u64, resume: Option<&Path>| RunSettings {
+        resume: resume.map(Path::to_path_buf),
+        log_every: 1,
+        ckpt_every: 2,
+        val_every: 2,
+        workers: 1,
+        ..RunSettings::new(out.to_path_buf(), steps)
+    };
+    let scorer = |run: &Path| -> anyhow::Result<HashMap<String, Tensor>> {
+        Ok(candle_core::safetensors::load(
+            run.join(pearl_rl::learned::SCORER_FILE),
+            &Device::Cpu,
+        )?)
+    };
+    let full = tmp.path().join("full");
+    let written = train(&settings(&full, 4, None), &o)?;
+    assert_eq!(written, full.join(pearl_rl::learned::SCORER_FILE));
+    assert!(full.join(pearl_rl::learned::SCORER_CONFIG_FILE).is_file());
+    let half = tmp.path().join("half");
+    train(&settings(&half, 2, None), &o)?;
+    assert!(
+        max_diff(&scorer(&half)?, &scorer(&full)?)? > 0.0,
+        "steps 3-4 moved nothing"
+    );
+    let resumed = tmp.path().join("resumed");
+    train(&settings(&resumed, 4, Some(&half)), &o)?;
+    assert_eq!(
+        max_diff(&scorer(&full)?, &scorer(&resumed)?)?,
+        0.0,
+        "resume must be exact"
+    );
+    // Resuming a finished run has nothing to do.
+    assert!(train(&settings(&full, 4, Some(&full)), &o).is_err());
+
+    let m = pearl_train::metrics::read_metrics(&resumed.join("metrics.jsonl"))?;
+    assert_eq!(
+        m.iter().map(|r| r.step).collect::<Vec<_>>(),
+        vec![1, 2, 3, 4]
+    );
+    for r in &m {
+        for key in ["loss", "progress_mse", "success_bce"] {
+            assert!(
+                r.get(key).is_some_and(f64::is_finite),
+                "{key} at {}",
+                r.step
+            );
+        }
+    }
+    for r in m.iter().filter(|r| r.step % 2 == 0) {
+        for src in ["real", "wm"] {
+            for key in ["progress_mse", "progress_const_mse", "success_bce"] {
+                let k = format!("val/{src}_{key}");
+                assert!(r.get(&k).is_some_and(f64::is_finite), "{k} at {}", r.step);
+            }
+        }
+    }
+    // What `pearl rl --scorer learned:RUN_DIR` loads.
+    let s = pearl_rl::scorer_from_spec(&format!("learned:{}", full.display()), &Device::Cpu)?;
+    let f = pearl_rl::FrameRgb {
+        width: 64,
+        height: 64,
+        data: vec![100; 64 * 64 * 3],
+    };
+    let scores = s.score(&[vec![f.clone(), f]], &["reach the red target".into()])?;
+    assert_eq!(scores[0].progress.len(), 2);
     Ok(())
 }

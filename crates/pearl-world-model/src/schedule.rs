@@ -51,7 +51,7 @@ mod tests {
 
     #[test]
     fn paper_refinement_schedule_numbers() {
-        // ANCHORS section 1 (paper App. A: ~0.089 at t=50, ~[0.169, 0.138, 0.106, 0.072]).
+        // Paper App. A: noise std ~0.089 at t = 50, ~[0.169, 0.138, 0.106, 0.072] at t = 100..40.
         let ac = squaredcos_cap_v2_alphas_cumprod(1000);
         let s = |t| noise_std(&ac, t).unwrap();
         assert!((s(50) - 0.0910).abs() < 5e-5, "{}", s(50));

@@ -1,6 +1,6 @@
 //! `pearl data ...`: dataset statistics, contact sheets, the small preset's tokenizer.
 
-use anyhow::{bail, Context, Result};
+use anyhow::Result;
 use pearl_data::{LeRobotDataset, QuantileMode};
 use std::path::PathBuf;
 
@@ -48,16 +48,6 @@ pub enum DataCmd {
     },
 }
 
-fn parse_mask(s: &str) -> Result<Vec<bool>> {
-    s.split(',')
-        .map(|t| match t.trim() {
-            "1" | "true" | "t" => Ok(true),
-            "0" | "false" | "f" => Ok(false),
-            x => bail!("mask entry `{x}` is not 1/0/true/false"),
-        })
-        .collect()
-}
-
 pub fn run(cmd: DataCmd) -> Result<()> {
     match cmd {
         DataCmd::Stats {
@@ -87,14 +77,11 @@ pub fn run(cmd: DataCmd) -> Result<()> {
                 }
             }
             if let Some(path) = oft {
-                let mask = mask.as_deref().map(parse_mask).transpose()?;
-                let name = dir
-                    .file_name()
-                    .map(|s| s.to_string_lossy().to_string())
-                    .unwrap_or_else(|| "dataset".into());
-                let v = pearl_data::oft_statistics_json(&ds, &name, &action_key, &state_key, mask)?;
-                std::fs::write(&path, serde_json::to_string_pretty(&v)?)
-                    .with_context(|| format!("cannot write {}", path.display()))?;
+                let mask = mask
+                    .as_deref()
+                    .map(pearl_data::parse_action_mask)
+                    .transpose()?;
+                pearl_data::write_oft_statistics(&ds, &path, &action_key, &state_key, mask)?;
             }
             Ok(())
         }

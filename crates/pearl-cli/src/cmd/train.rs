@@ -1,15 +1,11 @@
 //! `pearl train-vae | train-wm | train`: the stages before CRG-PRL.
 
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use clap::Args;
-use pearl_nn::optim::{AdamWConfig, LrSchedule};
-use pearl_train::stages::data::setup;
-use pearl_train::stages::runner::{self, checkpoint_dir, Optimisation};
-use pearl_train::stages::sft::SftStage;
-use pearl_train::stages::vae::{calibrate_latent_scale, VaeStage};
-use pearl_train::stages::world_model::{stage_file, WorldModelStage, WORLD_MODEL_FILE};
-use pearl_train::stages::StageArgs;
+use pearl_train::stages::runner::checkpoint_dir;
+use pearl_train::stages::sft::SftOptions;
+use pearl_train::stages::{RunSettings, StageArgs};
 
 #[derive(Args, Clone)]
 pub struct CommonArgs {
@@ -125,76 +121,40 @@ pub fn device(name: &str) -> anyhow::Result<candle_core::Device> {
     }
 }
 
-fn stage_args(c: &CommonArgs) -> anyhow::Result<StageArgs> {
-    let (first, rest) = c
-        .dataset
-        .split_first()
-        .ok_or_else(|| anyhow::anyhow!("--dataset is required"))?;
-    let mut a = StageArgs::new(&c.preset, first.clone(), c.steps, c.out.clone());
-    a.extra_datasets = rest.to_vec();
-    a.resume = c.resume.clone();
-    a.seed = c.seed;
-    a.batch_size = c.batch_size;
-    a.lr = c.lr;
-    a.warmup = c.warmup;
-    a.log_every = c.log_every.max(1);
-    a.ckpt_every = c.ckpt_every.max(1);
-    a.val_every = c.val_every.max(1);
-    a.workers = c.workers.max(1);
-    a.device = device(&c.device)?;
-    Ok(a)
-}
-
-fn optimisation(a: &StageArgs, cfg: &pearl_model::PearlConfig) -> Optimisation {
-    let t = &cfg.training;
-    let lr = a.lr.unwrap_or(t.lr);
-    let warmup = a.warmup.unwrap_or(t.warmup_steps as u64);
-    Optimisation {
-        adamw: AdamWConfig {
-            lr,
-            weight_decay: t.weight_decay,
-            ..AdamWConfig::default()
-        },
-        schedule: LrSchedule::new(lr, warmup.min(a.steps), a.steps),
-        grad_clip: t.grad_clip,
-        batch_size: a.batch_size.unwrap_or(t.batch_size),
-        groups: vec![],
+impl CommonArgs {
+    fn stage_args(&self) -> anyhow::Result<StageArgs> {
+        let run = RunSettings {
+            out: self.out.clone(),
+            steps: self.steps,
+            resume: self.resume.clone(),
+            seed: self.seed,
+            log_every: self.log_every,
+            ckpt_every: self.ckpt_every,
+            val_every: self.val_every,
+            workers: self.workers,
+            device: device(&self.device)?,
+        };
+        let mut a = StageArgs::from_run(&self.preset, &self.dataset, &run)?;
+        a.batch_size = self.batch_size;
+        a.lr = self.lr;
+        a.warmup = self.warmup;
+        Ok(a)
     }
 }
 
-fn finish(a: &StageArgs) -> anyhow::Result<()> {
-    let plots = pearl_train::plot::plot_run(&a.out)?;
-    eprintln!("checkpoint: {}", checkpoint_dir(&a.out).display());
+/// Print the checkpoint and plot paths of a finished run.
+pub fn finish(out: &Path) -> anyhow::Result<()> {
+    let plots = pearl_train::plot::plot_run(out)?;
+    eprintln!("checkpoint: {}", checkpoint_dir(out).display());
     for p in plots {
         eprintln!("plot: {}", p.display());
     }
     Ok(())
 }
 
-/// `--world-model-config`: replace the world-model section (the data's action width kept).
-fn override_world_model(
-    data: &mut pearl_train::stages::data::DataSetup,
-    c: &CommonArgs,
-) -> anyhow::Result<()> {
-    if let Some(p) = &c.world_model_config {
-        let s = std::fs::read_to_string(p)
-            .map_err(|e| anyhow::anyhow!("cannot read {}: {e}", p.display()))?;
-        let mut w = pearl_world_model::UwmConfig::from_json(&s)
-            .map_err(|e| anyhow::anyhow!("{}: {e}", p.display()))?;
-        w.action_dim = data.cfg.world_model.action_dim;
-        data.cfg.world_model = w;
-        data.cfg.validate()?;
-    }
-    Ok(())
-}
-
 pub fn run_vae(x: TrainVaeArgs) -> anyhow::Result<()> {
-    let a = stage_args(&x.common)?;
-    let mut data = setup(&a, &a.out)?;
-    override_world_model(&mut data, &x.common)?;
-    let stage = VaeStage::new(&data.cfg, a.seed, &a.device)?;
-    runner::run(&stage, &data, &a, optimisation(&a, &data.cfg))?;
-    let s = calibrate_latent_scale(&stage, &data, &a, 2048)?;
+    let a = x.common.stage_args()?;
+    let s = pearl_train::stages::vae::train(&a, x.common.world_model_config.as_deref())?;
     eprintln!(
         "latents: std {:.4} (mean {:.4}) over {} frames -> latent_scale {:.4}, {:.2}% outside the x0 clip",
         s.std,
@@ -203,62 +163,36 @@ pub fn run_vae(x: TrainVaeArgs) -> anyhow::Result<()> {
         s.latent_scale,
         100.0 * s.frac_outside_clip
     );
-    finish(&a)
+    finish(&a.out)
 }
 
 pub fn run_wm(x: TrainWmArgs) -> anyhow::Result<()> {
-    let a = stage_args(&x.common)?;
-    let mut data = setup(&a, &a.out)?;
-    override_world_model(&mut data, &x.common)?;
-    let stage = WorldModelStage::new(&data.cfg, &x.vae, a.seed, &a.device)?;
-    runner::run(&stage, &data, &a, optimisation(&a, &data.cfg))?;
-    pearl_train::stages::world_model::imagination_sheet(&stage, &data, &a)?;
-    finish(&a)
+    let a = x.common.stage_args()?;
+    let sheet = pearl_train::stages::world_model::train(
+        &a,
+        &x.vae,
+        x.common.world_model_config.as_deref(),
+    )?;
+    eprintln!("imagination: {}", sheet.display());
+    finish(&a.out)
 }
 
 pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
-    let a = stage_args(&x.common)?;
-    if !a.extra_datasets.is_empty() {
-        anyhow::bail!(
-            "`pearl train` takes one --dataset (the policy's demonstrations); several are for train-vae / train-wm"
-        );
-    }
-    let data = setup(&a, &a.out)?;
-    let mut cfg = data.cfg.clone();
-    if let Some(k) = x.k {
-        cfg.refine.k = k;
-    }
-    if let Some(w) = x.mse_warmup {
-        cfg.training.mse_warmup_steps = w;
-    }
-    match x.backbone.as_deref() {
-        None => {}
-        Some("full") => cfg.training.train_backbone = true,
-        Some("lora") => cfg.training.train_backbone = false,
+    let a = x.common.stage_args()?;
+    let train_backbone = match x.backbone.as_deref() {
+        None => None,
+        Some("full") => Some(true),
+        Some("lora") => Some(false),
         Some(other) => anyhow::bail!("unknown --backbone `{other}` (full or lora)"),
-    }
-    let wm = match (&x.world_model, x.allow_untrained_wm) {
-        (Some(run), _) => {
-            // The frozen world model is the one that run trained, with its config (codec
-            // scale, sizes): the preset's world-model section does not apply.
-            cfg.world_model = pearl_model::checkpoint::read_config(&checkpoint_dir(run))?.world_model;
-            Some(stage_file(run, WORLD_MODEL_FILE)?)
-        }
-        (None, true) => None,
-        (None, false) => anyhow::bail!(
-            "`pearl train` needs a trained world model (--world-model RUN_DIR from `pearl train-wm`); pass --allow-untrained-wm to train against a freshly initialised one"
-        ),
     };
-    let stage = SftStage::new(
-        &cfg,
-        wm,
-        a.seed,
-        &a.out,
-        data.bos_id,
-        data.pad_id,
-        precision(&x.precision)?,
-        &a.device,
-    )?;
-    runner::run(&stage, &data, &a, optimisation(&a, &cfg))?;
-    finish(&a)
+    let o = SftOptions {
+        world_model: x.world_model,
+        allow_untrained_wm: x.allow_untrained_wm,
+        k: x.k,
+        mse_warmup: x.mse_warmup,
+        train_backbone,
+        dtype: precision(&x.precision)?,
+    };
+    pearl_train::stages::sft::train(&a, &o)?;
+    finish(&a.out)
 }

@@ -124,6 +124,19 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
 }
 
 impl DataSetup {
+    /// Replace the world-model section of the config with the whole `UwmConfig` in the JSON
+    /// file `path` (`--world-model-config`), keeping the data's action width.
+    pub fn override_world_model(&mut self, path: &Path) -> anyhow::Result<()> {
+        let s = std::fs::read_to_string(path)
+            .with_context(|| format!("cannot read {}", path.display()))?;
+        let mut w = pearl_world_model::UwmConfig::from_json(&s)
+            .map_err(|e| anyhow::anyhow!("{}: {e}", path.display()))?;
+        w.action_dim = self.cfg.world_model.action_dim;
+        self.cfg.world_model = w;
+        self.cfg.validate()?;
+        Ok(())
+    }
+
     pub fn builder(&self, mode: ImageMode) -> anyhow::Result<SampleBuilder> {
         SampleBuilder::new(
             self.ds.clone(),

@@ -43,21 +43,24 @@ impl StepLoss {
     }
 }
 
-/// A training stage: its loss, validation loss and how it saves itself.
-pub trait Stage {
+/// A training stage: its loss, validation loss and how it saves itself. `B` is what one
+/// optimizer step consumes: a collated [`BatchTensors`] for the stages on a LeRobot loader
+/// ([`run`]), anything else for stages with their own batches ([`run_batches`], e.g. the reward
+/// scorer's labelled sequences).
+pub trait Stage<B = BatchTensors> {
     fn name(&self) -> &'static str;
     fn store(&self) -> &ParamStore;
     /// File (inside a checkpoint directory) holding the trainable weights.
     fn weights_file(&self) -> &'static str;
     /// Loss to minimise at optimizer step `step` (0-based) and named terms to log.
-    fn loss(&self, batch: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss>;
-    /// Validation loss (no gradient needed).
-    fn val_loss(&self, batch: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64>;
-    /// Extra named diagnostics on the first validation batch, logged with `val_loss` (e.g. the
-    /// SFT stage's plan sensitivity).
+    fn loss(&self, batch: &B, step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss>;
+    /// Validation loss of one held-out batch (no gradient needed); `val_loss` logs the mean.
+    fn val_loss(&self, batch: &B, rng: &mut Rng) -> anyhow::Result<f64>;
+    /// Extra named diagnostics on the validation batches (all of them, in order), logged with
+    /// `val_loss` (e.g. the SFT stage's plan sensitivity on the first one).
     fn val_diagnostics(
         &self,
-        _batch: &BatchTensors,
+        _batches: &[B],
         _rng: &mut Rng,
     ) -> anyhow::Result<Vec<(String, f64)>> {
         Ok(vec![])
@@ -98,6 +101,27 @@ pub struct Optimisation {
 }
 
 impl Optimisation {
+    /// The supervised stages' optimisation (`train-vae`, `train-wm`, `train`): AdamW at the
+    /// config's peak rate and weight decay (or `args.lr`), linear warm-up (`args.warmup` or the
+    /// config's) then cosine to 0 at `args.steps`, the config's clipping and batch size (or
+    /// `args.batch_size`).
+    pub fn supervised(args: &StageArgs, cfg: &pearl_model::PearlConfig) -> Self {
+        let t = &cfg.training;
+        let lr = args.lr.unwrap_or(t.lr);
+        let warmup = args.warmup.unwrap_or(t.warmup_steps as u64);
+        Self {
+            adamw: AdamWConfig {
+                lr,
+                weight_decay: t.weight_decay,
+                ..AdamWConfig::default()
+            },
+            schedule: LrSchedule::new(lr, warmup.min(args.steps), args.steps),
+            grad_clip: t.grad_clip,
+            batch_size: args.batch_size.unwrap_or(t.batch_size),
+            groups: vec![],
+        }
+    }
+
     /// The optimizer over `vars`, split into `groups` when there are any (every trainable
     /// weight must fall into exactly one group).
     fn optimizer(&self, vars: Vec<(String, candle_core::Var)>) -> anyhow::Result<AdamW> {
@@ -145,8 +169,8 @@ fn step_rng(seed: u64, step: u64) -> Rng {
 }
 
 /// Save into `run_dir/checkpoint` atomically: write a sibling temp dir, then swap it in.
-fn save_checkpoint(
-    stage: &dyn Stage,
+fn save_checkpoint<B>(
+    stage: &dyn Stage<B>,
     opt: &AdamW,
     state: &TrainerState,
     run_dir: &Path,
@@ -178,7 +202,7 @@ fn save_checkpoint(
 }
 
 /// Load weights and optimizer state from `run_dir/checkpoint`; returns the step to continue at.
-fn resume(stage: &dyn Stage, opt: &mut AdamW, run_dir: &Path) -> anyhow::Result<u64> {
+fn resume<B>(stage: &dyn Stage<B>, opt: &mut AdamW, run_dir: &Path) -> anyhow::Result<u64> {
     let dir = checkpoint_dir(run_dir);
     let st_path = dir.join(TRAINER_STATE_FILE);
     let st: TrainerState = serde_json::from_str(
@@ -211,13 +235,41 @@ fn resume(stage: &dyn Stage, opt: &mut AdamW, run_dir: &Path) -> anyhow::Result<
     Ok(st.step)
 }
 
-/// Train `stage` for `args.steps` optimizer steps (continuing a checkpoint with `--resume`).
+/// Train `stage` for `args.steps` optimizer steps on the loader of `setup` (continuing a
+/// checkpoint with `--resume`).
 pub fn run(
     stage: &dyn Stage,
     setup: &DataSetup,
     args: &StageArgs,
     o: Optimisation,
 ) -> anyhow::Result<()> {
+    let val: Vec<BatchTensors> = setup
+        .val_batches(args, o.batch_size)?
+        .iter()
+        .map(|b| b.to_tensors(&args.device))
+        .collect::<candle_core::Result<_>>()?;
+    let batch_size = o.batch_size;
+    run_batches(stage, args, o, &val, |start| {
+        let dev = args.device.clone();
+        Ok(setup
+            .train_loader(args, batch_size, start)?
+            .map(move |b| Ok(b?.to_tensors(&dev)?)))
+    })
+}
+
+/// Train `stage` for `args.steps` optimizer steps (continuing a checkpoint with `--resume`):
+/// `train(start)` gives the batches of steps `start, start + 1, ..` in order (a function of
+/// the seed and the step, so that resume is exact), `val` the fixed held-out batches.
+pub fn run_batches<B, I>(
+    stage: &dyn Stage<B>,
+    args: &StageArgs,
+    o: Optimisation,
+    val: &[B],
+    train: impl FnOnce(u64) -> anyhow::Result<I>,
+) -> anyhow::Result<()>
+where
+    I: Iterator<Item = anyhow::Result<B>>,
+{
     let run_dir = &args.out;
     std::fs::create_dir_all(run_dir)?;
     let vars = stage.store().vars();
@@ -251,12 +303,7 @@ pub fn run(
     } else {
         MetricsWriter::create(run_dir)?
     };
-    let val: Vec<BatchTensors> = setup
-        .val_batches(args, o.batch_size)?
-        .iter()
-        .map(|b| b.to_tensors(&args.device))
-        .collect::<candle_core::Result<_>>()?;
-    let mut loader = setup.train_loader(args, o.batch_size, start)?;
+    let mut loader = train(start)?;
     let mut bar = TrainProgress::new(args.steps, start);
     let mut state = TrainerState {
         stage: stage.name().into(),
@@ -270,8 +317,7 @@ pub fn run(
     for step in start..args.steps {
         let batch = loader
             .next()
-            .ok_or_else(|| anyhow::anyhow!("data loader ended early at step {step}"))??
-            .to_tensors(&args.device)?;
+            .ok_or_else(|| anyhow::anyhow!("data loader ended early at step {step}"))??;
         let mut rng = step_rng(args.seed, step);
         let StepLoss { loss, terms, lists } = stage.loss(&batch, step, &mut rng)?;
         let loss_v = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
@@ -298,7 +344,7 @@ pub fn run(
                     tot += stage.val_loss(b, &mut step_rng(args.seed ^ 0xa11, i as u64))?;
                 }
                 row.push(("val_loss".into(), tot / val.len() as f64));
-                row.extend(stage.val_diagnostics(&val[0], &mut step_rng(args.seed ^ 0xd1a, 0))?);
+                row.extend(stage.val_diagnostics(val, &mut step_rng(args.seed ^ 0xd1a, 0))?);
             }
             let mut rec = crate::metrics::MetricRecord::new(done);
             rec.values.extend(row);

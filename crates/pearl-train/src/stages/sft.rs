@@ -14,8 +14,84 @@ use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 
-use super::runner::{Stage, StepLoss};
+use super::runner::{checkpoint_dir, Optimisation, Stage, StepLoss};
+use super::world_model::{stage_file, WORLD_MODEL_FILE};
+use super::StageArgs;
 use crate::losses::{sft_objective, LossWeights};
+
+/// What `pearl train` sets beside the run: the frozen world model and config overrides.
+#[derive(Clone, Debug)]
+pub struct SftOptions {
+    /// The `train-wm` run whose world model stays frozen (its config's world-model section
+    /// replaces the preset's).
+    pub world_model: Option<PathBuf>,
+    /// Without `world_model`, train against a freshly initialised one (tests, smoke runs).
+    pub allow_untrained_wm: bool,
+    /// Refinement rounds K.
+    pub k: Option<usize>,
+    /// Steps of the action-MSE warm-up omega(n).
+    pub mse_warmup: Option<usize>,
+    /// `Some(true)`: every backbone weight trains; `Some(false)`: LoRA over a frozen base.
+    pub train_backbone: Option<bool>,
+    /// Compute precision, `F32` or `BF16`.
+    pub dtype: DType,
+}
+
+impl Default for SftOptions {
+    fn default() -> Self {
+        Self {
+            world_model: None,
+            allow_untrained_wm: false,
+            k: None,
+            mse_warmup: None,
+            train_backbone: None,
+            dtype: DType::F32,
+        }
+    }
+}
+
+/// `pearl train`: supervised PearlVLA training on `args.dataset` against a frozen world model.
+pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
+    if !args.extra_datasets.is_empty() {
+        anyhow::bail!(
+            "`pearl train` takes one --dataset (the policy's demonstrations); several are for train-vae / train-wm"
+        );
+    }
+    let data = super::data::setup(args, &args.out)?;
+    let mut cfg = data.cfg.clone();
+    if let Some(k) = o.k {
+        cfg.refine.k = k;
+    }
+    if let Some(w) = o.mse_warmup {
+        cfg.training.mse_warmup_steps = w;
+    }
+    if let Some(t) = o.train_backbone {
+        cfg.training.train_backbone = t;
+    }
+    let wm = match (&o.world_model, o.allow_untrained_wm) {
+        (Some(run), _) => {
+            // The frozen world model is the one that run trained, with its config (codec
+            // scale, sizes): the preset's world-model section does not apply.
+            cfg.world_model = checkpoint::read_config(&checkpoint_dir(run))?.world_model;
+            Some(stage_file(run, WORLD_MODEL_FILE)?)
+        }
+        (None, true) => None,
+        (None, false) => anyhow::bail!(
+            "`pearl train` needs a trained world model (--world-model RUN_DIR from `pearl train-wm`); pass --allow-untrained-wm to train against a freshly initialised one"
+        ),
+    };
+    let stage = SftStage::new(
+        &cfg,
+        wm,
+        args.seed,
+        &args.out,
+        data.bos_id,
+        data.pad_id,
+        o.dtype,
+        &args.device,
+    )?;
+    super::runner::run(&stage, &data, args, Optimisation::supervised(args, &cfg))
+}
 
 pub struct SftStage {
     store: ParamStore,
@@ -214,13 +290,16 @@ impl Stage for SftStage {
         let (l, _) = self.objective(b, u64::MAX, rng, false)?;
         Ok(l.mse.to_dtype(DType::F64)?.to_scalar::<f64>()?)
     }
-    /// `plan_sensitivity` of round 0 on the held-out batch (K > 0 only): see
+    /// `plan_sensitivity` of round 0 on the first held-out batch (K > 0 only): see
     /// `pearl_model::refine::diagnostics`.
     fn val_diagnostics(
         &self,
-        b: &BatchTensors,
+        batches: &[BatchTensors],
         rng: &mut Rng,
     ) -> anyhow::Result<Vec<(String, f64)>> {
+        let Some(b) = batches.first() else {
+            return Ok(vec![]);
+        };
         if self.cfg.refine.k == 0 || b.images.dim(0)? < 2 {
             return Ok(vec![]);
         }

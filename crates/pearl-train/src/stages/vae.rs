@@ -11,7 +11,8 @@ use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 use pearl_world_model::{CodecConfig, SmallVae};
 
-use super::runner::{Stage, StepLoss};
+use super::runner::{Optimisation, Stage, StepLoss};
+use super::StageArgs;
 
 pub const VAE_FILE: &str = "vae.safetensors";
 pub const VAE_PREFIX: &str = "world_model.obs_encoder.vae.";
@@ -189,4 +190,22 @@ pub fn calibrate_latent_scale(
         serde_json::to_string_pretty(&stats)?.as_bytes(),
     )?;
     Ok(stats)
+}
+
+/// `pearl train-vae`: the VAE stage on `args`' datasets (the world-model section replaced by
+/// the `UwmConfig` JSON at `world_model_config`, if any), then [`calibrate_latent_scale`] on
+/// up to 2048 frames.
+pub fn train(args: &StageArgs, world_model_config: Option<&Path>) -> anyhow::Result<LatentStats> {
+    let mut data = super::data::setup(args, &args.out)?;
+    if let Some(p) = world_model_config {
+        data.override_world_model(p)?;
+    }
+    let stage = VaeStage::new(&data.cfg, args.seed, &args.device)?;
+    super::runner::run(
+        &stage,
+        &data,
+        args,
+        Optimisation::supervised(args, &data.cfg),
+    )?;
+    calibrate_latent_scale(&stage, &data, args, 2048)
 }

@@ -14,7 +14,7 @@ use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 use pearl_world_model::{LatentWorldModel, SmallVae, Uwm};
 
-use super::runner::{checkpoint_dir, Stage, StepLoss};
+use super::runner::{checkpoint_dir, Optimisation, Stage, StepLoss};
 use super::vae::{VAE_FILE, VAE_PREFIX};
 
 pub const WORLD_MODEL_FILE: &str = "world_model.safetensors";
@@ -148,4 +148,26 @@ pub fn imagination_sheet(
     let path = args.out.join("imagination.png");
     crate::imagery::save_pair_sheet(&b.future, &imagined, &path)?;
     Ok(path)
+}
+
+/// `pearl train-wm`: the world model over the frozen VAE of the `train-vae` run `vae_run`, on
+/// `args`' datasets (the world-model section replaced by the `UwmConfig` JSON at
+/// `world_model_config`, if any); returns the path of [`imagination_sheet`].
+pub fn train(
+    args: &super::StageArgs,
+    vae_run: &Path,
+    world_model_config: Option<&Path>,
+) -> anyhow::Result<PathBuf> {
+    let mut data = super::data::setup(args, &args.out)?;
+    if let Some(p) = world_model_config {
+        data.override_world_model(p)?;
+    }
+    let stage = WorldModelStage::new(&data.cfg, vae_run, args.seed, &args.device)?;
+    super::runner::run(
+        &stage,
+        &data,
+        args,
+        Optimisation::supervised(args, &data.cfg),
+    )?;
+    imagination_sheet(&stage, &data, args)
 }

@@ -8,7 +8,12 @@
 //! inference is the deterministic mean (the supervised code path).
 
 pub mod collect;
+pub mod run;
 pub mod write_back;
+
+pub use run::{
+    check_same_artifacts, optimisation, score, RlOverrides, RlRun, ScoreOptions, ScoreReport,
+};
 
 use std::path::{Path, PathBuf};
 
