@@ -55,6 +55,26 @@ def success_summary(successes: int, trials: int) -> dict[str, Any]:
     }
 
 
+def runs_summary(runs: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """`success_summary` of a task's episodes / trials (dicts with a boolean `success`)."""
+    return success_summary(sum(x["success"] for x in runs), len(runs))
+
+
+def eval_summary(tasks: dict[str, Any], seconds: float, **first: Any) -> dict[str, Any]:
+    """The `summary` of an eval results JSON from its per-task entries (`success_summary`
+    fields): the keys of `first`, the mean per-task success, the pooled success over every
+    trial, each task's rate and the wall time."""
+    rates = [v["success_rate"] for v in tasks.values()]
+    return {
+        **first,
+        "mean_task_success": float(np.mean(rates)) if rates else None,
+        "overall": success_summary(sum(v["successes"] for v in tasks.values()),
+                                   sum(v["trials"] for v in tasks.values())),
+        "per_task": {k: v["success_rate"] for k, v in tasks.items()},
+        "seconds": seconds,
+    }
+
+
 # --------------------------------------------------------------------------------------
 # Images
 # --------------------------------------------------------------------------------------

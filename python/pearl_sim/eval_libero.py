@@ -36,9 +36,9 @@ from .common import (
     resize_image,
     rotate180,
     save_video,
-    success_summary,
     write_json,
 )
+from .common import eval_summary, runs_summary  # the results JSON's summaries
 from .eval_metaworld import _plain
 
 TASK_MAX_STEPS = {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
@@ -236,7 +236,6 @@ def evaluate(host: str, port: int, suite_name: str, task_ids: list[int] | None, 
                        "env_seed": env_seed, "fast_render": fast_render},
             "tasks": {},
         }
-        total_s = total_n = 0
         t_start = time.time()
         for tid in ids:
             task = suite.get_task(tid)
@@ -268,21 +267,11 @@ def evaluate(host: str, port: int, suite_name: str, task_ids: list[int] | None, 
                     env.close()
                 except Exception:
                     pass
-            s = sum(x["success"] for x in trials_out)
             dt = time.time() - t_task
-            results["tasks"][str(tid)] = {"task_id": tid, "instruction": prompt, **success_summary(s, len(trials_out)),
+            results["tasks"][str(tid)] = {"task_id": tid, "instruction": prompt, **runs_summary(trials_out),
                                           "env_steps_per_s": steps_task / dt if dt > 0 else None, "trials": trials_out}
-            total_s += s
-            total_n += len(trials_out)
             write_json(results, out)
-        rates = [v["success_rate"] for v in results["tasks"].values()]
-        results["summary"] = {
-            "suite": suite_name,
-            "mean_task_success": float(np.mean(rates)) if rates else None,
-            "overall": success_summary(total_s, total_n),
-            "per_task": {k: v["success_rate"] for k, v in results["tasks"].items()},
-            "seconds": time.time() - t_start,
-        }
+        results["summary"] = eval_summary(results["tasks"], time.time() - t_start, suite=suite_name)
         write_json(results, out)
         return results
     finally:

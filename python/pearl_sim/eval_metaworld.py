@@ -19,9 +19,9 @@ from .common import (
     connect_policy,
     infer,
     save_video,
-    success_summary,
     write_json,
 )
+from .common import eval_summary, runs_summary  # the results JSON's summaries
 from .metaworld_env import DEFAULT_CAMERA, MAX_EPISODE_STEPS, MetaWorldSim, instruction_for, proprio_from_obs
 
 
@@ -96,7 +96,6 @@ def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, i
                        "replan_steps": replan_steps, "max_steps": max_steps},
             "tasks": {},
         }
-        total_s, total_n = 0, 0
         t0 = time.time()
         for task in tasks:
             sim = MetaWorldSim(task, seed, image_size=image_size, camera=camera)
@@ -117,18 +116,9 @@ def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, i
             finally:
                 bar.close()
                 sim.close()
-            s = sum(x["success"] for x in eps)
-            results["tasks"][task] = {"instruction": prompts[task], **success_summary(s, len(eps)), "episodes": eps}
-            total_s += s
-            total_n += len(eps)
+            results["tasks"][task] = {"instruction": prompts[task], **runs_summary(eps), "episodes": eps}
             write_json(results, out)  # partial results survive a crash
-        rates = [v["success_rate"] for v in results["tasks"].values()]
-        results["summary"] = {
-            "mean_task_success": float(np.mean(rates)) if rates else None,
-            "overall": success_summary(total_s, total_n),
-            "per_task": {t: v["success_rate"] for t, v in results["tasks"].items()},
-            "seconds": time.time() - t0,
-        }
+        results["summary"] = eval_summary(results["tasks"], time.time() - t0)
         write_json(results, out)
         return results
     finally:

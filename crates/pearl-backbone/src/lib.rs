@@ -16,6 +16,6 @@ pub use config::{
     LlamaConfig, LoraConfig, ParamCounts, PrismaticConfig, ProjectorConfig, VitConfig,
 };
 pub use llama::Llama;
-pub use mask::{positions_skipping_pads, prefix_lm_mask};
+pub use mask::PrefixLayout;
 pub use prismatic::{ExtraTokens, PrismaticBackbone, Projector};
 pub use vit::{preprocess, VisionTower};

@@ -10,7 +10,7 @@ use pearl_nn::store::ParamStore;
 
 use crate::config::{PrismaticConfig, ProjectorConfig};
 use crate::llama::Llama;
-use crate::mask::{positions_skipping_pads, prefix_lm_mask};
+use crate::mask::PrefixLayout;
 use crate::vit::{preprocess, VisionTower};
 
 /// OpenVLA's `PrismaticProjector` (fused): `fc1 -> GELU -> fc2 -> GELU -> fc3`.
@@ -166,7 +166,7 @@ impl PrismaticBackbone {
     }
 
     /// Paper Sec. 3.2: run `[BOS][vision][proprio][text][meta_query]` through the LLM under the
-    /// prefix-LM mask ([`prefix_lm_mask`]) and return the final-layer hidden states of the
+    /// prefix-LM mask ([`PrefixLayout::mask`]) and return the final-layer hidden states of the
     /// meta-query positions, `(B, n_meta, hidden)`.
     ///
     /// `images`: `(B, cams, 3, S, S)` in `[0, 1]`; `text_ids`: `(B, L)` prompt ids *without* BOS
@@ -237,8 +237,9 @@ impl PrismaticBackbone {
         )?;
         let t = seq.dim(1)?;
         let prefix = t - n_meta;
-        let mask = prefix_lm_mask(prefix, n_meta, &pads, dev)?.to_dtype(dtype)?;
-        let pos = positions_skipping_pads(prefix, n_meta, &pads, dev)?;
+        let layout = PrefixLayout::new(prefix, n_meta, &pads);
+        let mask = layout.mask(dev)?.to_dtype(dtype)?;
+        let pos = layout.positions(dev)?;
         let h = self.llm.forward_t(&seq, Some(&mask), Some(&pos), train)?;
         h.narrow(1, prefix, n_meta)
     }

@@ -180,10 +180,11 @@ fn llama_with_prefix_lm_mask_matches_transformers() -> anyhow::Result<()> {
     let mask = get(&m, "mask")?;
     let pos = get(&m, "position_ids")?;
     let want = get(&m, "last_hidden_state")?;
-    // The fixture's mask is the one prefix_lm_mask builds (prefix 7, 3 meta-queries, pads [0, 2]).
-    let ours = pearl_backbone::prefix_lm_mask(7, 3, &[0, 2], &dev)?;
+    // The fixture's mask is the one PrefixLayout builds (prefix 7, 3 meta-queries, pads [0, 2]).
+    let layout = pearl_backbone::PrefixLayout::new(7, 3, &[0, 2]);
+    let ours = layout.mask(&dev)?;
     assert_eq!(max_abs_diff(&ours, &mask)?, 0.0);
-    let ours_pos = pearl_backbone::positions_skipping_pads(7, 3, &[0, 2], &dev)?;
+    let ours_pos = layout.positions(&dev)?;
     assert_eq!(max_abs_diff(&ours_pos, &pos)?, 0.0);
     for train in [true, false] {
         let got = llama.forward_t(&x, Some(&ours), Some(&ours_pos), train)?;

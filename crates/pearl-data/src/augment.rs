@@ -157,19 +157,17 @@ pub fn random_crop(img: &ImageF32, area: f32, rng: &mut Rng) -> ImageF32 {
     crop_resize(img, x0, y0, bw, bh, img.h, img.w)
 }
 
+/// The central `bw x bh` box of `img` resized back to the image's size.
+fn centred_box(img: &ImageF32, bw: f32, bh: f32) -> ImageF32 {
+    let (x0, y0) = ((img.w as f32 - bw) / 2.0, (img.h as f32 - bh) / 2.0);
+    crop_resize(img, x0, y0, bw, bh, img.h, img.w)
+}
+
 /// Centre crop of `area` (evaluation; OFT uses [`EVAL_CROP_AREA`]), resized back.
 pub fn center_crop(img: &ImageF32, area: f32) -> ImageF32 {
     let s = area.clamp(0.0, 1.0).sqrt();
     let (bw, bh) = (img.w as f32 * s, img.h as f32 * s);
-    crop_resize(
-        img,
-        (img.w as f32 - bw) / 2.0,
-        (img.h as f32 - bh) / 2.0,
-        bw,
-        bh,
-        img.h,
-        img.w,
-    )
+    centred_box(img, bw, bh)
 }
 
 pub fn adjust_brightness(img: &mut ImageF32, delta: f32) {
@@ -290,15 +288,7 @@ impl Stretch {
         } else {
             bh /= self.factor;
         }
-        crop_resize(
-            img,
-            (img.w as f32 - bw) / 2.0,
-            (img.h as f32 - bh) / 2.0,
-            bw,
-            bh,
-            img.h,
-            img.w,
-        )
+        centred_box(img, bw, bh)
     }
 }
 

@@ -7,7 +7,7 @@
 //! `Rng::derive(seed, "aug/s/i")`. A batch is therefore a function of `(seed, step)` alone,
 //! whatever the number of worker threads, and a run resumes exactly from `start_step`.
 
-use crate::sample::{Sample, SampleBuilder, SampleSpec};
+use crate::sample::{Sample, SampleBuffers, SampleBuilder, SampleSpec};
 use crate::tokenize::pad_batch;
 use anyhow::{anyhow, bail, Result};
 use candle_core::{Device, Tensor};
@@ -33,11 +33,8 @@ pub struct Batch {
     pub teacher_frames: usize,
     pub future_frames: usize,
     pub token_len: usize,
-    pub images: Vec<f32>,
-    pub proprio: Vec<f32>,
-    pub actions: Vec<f32>,
-    pub teacher: Vec<f32>,
-    pub future: Vec<f32>,
+    /// The samples' buffers, one after another.
+    pub buffers: SampleBuffers,
     pub tokens: Vec<u32>,
     pub token_lens: Vec<u32>,
     pub episodes: Vec<u32>,
@@ -80,9 +77,6 @@ impl Batch {
         if samples.is_empty() {
             bail!("cannot collate an empty batch");
         }
-        let cat = |f: &dyn Fn(&Sample) -> &Vec<f32>| -> Vec<f32> {
-            samples.iter().flat_map(|s| f(s).iter().copied()).collect()
-        };
         let seqs: Vec<Vec<u32>> = samples.iter().map(|s| s.tokens.clone()).collect();
         let (tokens, token_lens, token_len) = pad_batch(&seqs, pad_id, None);
         Ok(Batch {
@@ -98,11 +92,7 @@ impl Batch {
             teacher_frames: spec.teacher_frames,
             future_frames: spec.future_frames,
             token_len,
-            images: cat(&|s| &s.images),
-            proprio: cat(&|s| &s.proprio),
-            actions: cat(&|s| &s.actions),
-            teacher: cat(&|s| &s.teacher),
-            future: cat(&|s| &s.future),
+            buffers: SampleBuffers::concat(samples.iter().map(|s| &s.buffers)),
             tokens,
             token_lens,
             episodes: samples.iter().map(|s| s.episode as u32).collect(),
@@ -112,18 +102,18 @@ impl Batch {
     }
 
     pub fn to_tensors(&self, dev: &Device) -> candle_core::Result<BatchTensors> {
-        let (b, s) = (self.batch_size, self.image_size);
+        let (b, s, x) = (self.batch_size, self.image_size, &self.buffers);
         Ok(BatchTensors {
-            images: Tensor::from_slice(&self.images, (b, self.n_cams, 3, s, s), dev)?,
-            proprio: Tensor::from_slice(&self.proprio, (b, self.history, self.state_dim), dev)?,
-            actions: Tensor::from_slice(&self.actions, (b, self.horizon, self.action_dim), dev)?,
+            images: Tensor::from_slice(&x.images, (b, self.n_cams, 3, s, s), dev)?,
+            proprio: Tensor::from_slice(&x.proprio, (b, self.history, self.state_dim), dev)?,
+            actions: Tensor::from_slice(&x.actions, (b, self.horizon, self.action_dim), dev)?,
             teacher: Tensor::from_slice(
-                &self.teacher,
+                &x.teacher,
                 (b, self.views * self.teacher_frames, 3, s, s),
                 dev,
             )?,
             future: Tensor::from_slice(
-                &self.future,
+                &x.future,
                 (b, self.views, self.future_frames, 3, s, s),
                 dev,
             )?,

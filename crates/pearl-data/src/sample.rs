@@ -99,9 +99,10 @@ pub enum ImageMode {
     Plain,
 }
 
-/// One sample (flat buffers; shapes in the docs of each field).
-#[derive(Clone, Debug, PartialEq)]
-pub struct Sample {
+/// The flat `f32` buffers of one sample ([`Sample::buffers`]), or of a batch's samples one
+/// after another ([`crate::Batch::buffers`]). Shapes are per sample.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct SampleBuffers {
     /// `[n_cams, 3, S, S]`
     pub images: Vec<f32>,
     /// `[P, state_dim]`, normalised
@@ -112,6 +113,27 @@ pub struct Sample {
     pub teacher: Vec<f32>,
     /// `[views, future_frames, 3, S, S]`
     pub future: Vec<f32>,
+}
+
+impl SampleBuffers {
+    /// The buffers of `parts`, one after another (collation).
+    pub fn concat<'a>(parts: impl IntoIterator<Item = &'a SampleBuffers>) -> Self {
+        let mut out = Self::default();
+        for p in parts {
+            out.images.extend_from_slice(&p.images);
+            out.proprio.extend_from_slice(&p.proprio);
+            out.actions.extend_from_slice(&p.actions);
+            out.teacher.extend_from_slice(&p.teacher);
+            out.future.extend_from_slice(&p.future);
+        }
+        out
+    }
+}
+
+/// One sample: its buffers, prompt tokens and where it comes from.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Sample {
+    pub buffers: SampleBuffers,
     pub tokens: Vec<u32>,
     /// Episode index (from the episodes table), global frame index, task index.
     pub episode: usize,
@@ -307,11 +329,13 @@ impl SampleBuilder {
             None => Vec::new(),
         };
         Ok(Sample {
-            images,
-            proprio,
-            actions,
-            teacher,
-            future,
+            buffers: SampleBuffers {
+                images,
+                proprio,
+                actions,
+                teacher,
+                future,
+            },
             tokens,
             episode: ep.episode_index,
             frame: global_row,

@@ -648,26 +648,18 @@ impl BoundsQ99 {
 
     /// Normalise rows of `dim` values in place (training direction, clipped).
     pub fn normalize(&self, x: &mut [f32]) -> Result<()> {
-        let d = self.dim();
-        if d == 0 || !x.len().is_multiple_of(d) {
-            bail!(
-                "BOUNDS_Q99: {} values is not a multiple of dim {d}",
-                x.len()
-            );
-        }
-        for row in x.chunks_exact_mut(d) {
-            for (i, v) in row.iter_mut().enumerate() {
-                if self.mask[i] {
-                    let (lo, hi) = (self.q01[i], self.q99[i]);
-                    *v = (2.0 * (*v - lo) / (hi - lo + 1e-8) - 1.0).clamp(-1.0, 1.0);
-                }
-            }
-        }
-        Ok(())
+        self.map_masked(x, |v, lo, hi| {
+            (2.0 * (v - lo) / (hi - lo + 1e-8) - 1.0).clamp(-1.0, 1.0)
+        })
     }
 
     /// Inverse (inference direction, OFT: `0.5 (a + 1) (q99 - q01 + 1e-8) + q01`, no clipping).
     pub fn unnormalize(&self, x: &mut [f32]) -> Result<()> {
+        self.map_masked(x, |v, lo, hi| 0.5 * (v + 1.0) * (hi - lo + 1e-8) + lo)
+    }
+
+    /// `f(value, q01, q99)` over the masked dimensions of rows of `dim` values, in place.
+    fn map_masked(&self, x: &mut [f32], f: impl Fn(f32, f32, f32) -> f32) -> Result<()> {
         let d = self.dim();
         if d == 0 || !x.len().is_multiple_of(d) {
             bail!(
@@ -678,8 +670,7 @@ impl BoundsQ99 {
         for row in x.chunks_exact_mut(d) {
             for (i, v) in row.iter_mut().enumerate() {
                 if self.mask[i] {
-                    let (lo, hi) = (self.q01[i], self.q99[i]);
-                    *v = 0.5 * (*v + 1.0) * (hi - lo + 1e-8) + lo;
+                    *v = f(*v, self.q01[i], self.q99[i]);
                 }
             }
         }

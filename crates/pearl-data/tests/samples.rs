@@ -40,36 +40,38 @@ fn sample_contents_follow_the_index_rules() {
     let s = 16 * 16 * 3;
     // Row 5 = first frame of episode 1 (length 7).
     let x = b.build(5, &mut Rng::new(0)).unwrap();
+    let xb = &x.buffers;
     assert_eq!(x.episode, 1);
-    assert_eq!(x.images.len(), 2 * s);
-    assert_eq!(x.proprio.len(), 3 * 8);
+    assert_eq!(xb.images.len(), 2 * s);
+    assert_eq!(xb.proprio.len(), 3 * 8);
     assert_eq!(
-        &x.proprio[0..8],
-        &x.proprio[16..24],
+        &xb.proprio[0..8],
+        &xb.proprio[16..24],
         "history repeats the first state"
     );
-    assert_eq!(x.actions.len(), 4 * 7);
-    assert_eq!(x.teacher.len(), 4 * s);
+    assert_eq!(xb.actions.len(), 4 * 7);
+    assert_eq!(xb.teacher.len(), 4 * s);
     assert_eq!(
-        x.teacher[..s],
-        x.teacher[s..2 * s],
+        xb.teacher[..s],
+        xb.teacher[s..2 * s],
         "t-1 clamps to t at the episode start"
     );
     assert_eq!(
-        x.teacher[s..2 * s],
-        x.images[..s],
+        xb.teacher[s..2 * s],
+        xb.images[..s],
         "teacher frame t == current image"
     );
-    assert_eq!(x.future.len(), 4 * s);
+    assert_eq!(xb.future.len(), 4 * s);
     // Gripper (mask false) passes through unnormalised.
-    assert_eq!(x.actions[6], ds.row("action", 5).unwrap()[6]);
+    assert_eq!(xb.actions[6], ds.row("action", 5).unwrap()[6]);
     // Last frame of episode 1 (row 11): the chunk repeats the last action, futures clamp.
     let y = b.build(11, &mut Rng::new(0)).unwrap();
-    assert_eq!(y.actions[0..7], y.actions[21..28]);
-    assert_eq!(y.future[..s], y.future[s..2 * s]);
+    let yb = &y.buffers;
+    assert_eq!(yb.actions[0..7], yb.actions[21..28]);
+    assert_eq!(yb.future[..s], yb.future[s..2 * s]);
     assert_eq!(
-        y.future[..s],
-        y.images[..s],
+        yb.future[..s],
+        yb.images[..s],
         "future clamps to the last frame"
     );
     assert_eq!(y.tokens[0], 2);

@@ -7,6 +7,7 @@ pub mod activation;
 pub mod adaln;
 pub mod attention;
 pub mod conv;
+pub mod device;
 pub mod embed;
 pub mod gradcheck;
 pub mod io;

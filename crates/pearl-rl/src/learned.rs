@@ -516,14 +516,9 @@ impl LearnedScorer {
         Ok(l)
     }
 
-    /// Per-frame progress and success probabilities (inference path).
-    pub fn predict(
-        &self,
-        frames: &[Vec<FrameRgb>],
-        instructions: &[String],
-    ) -> anyhow::Result<Vec<FrameScores>> {
-        let (f, text) = self.inputs(frames, instructions)?;
-        let (p, z) = self.forward_t(&f, &text, false)?;
+    /// Per-frame progress and success probabilities of [`Self::inputs`] (inference path).
+    pub fn predict(&self, frames: &Tensor, text: &Tensor) -> anyhow::Result<Vec<FrameScores>> {
+        let (p, z) = self.forward_t(frames, text, false)?;
         let q = candle_nn::ops::sigmoid(&z)?;
         let p = p.to_dtype(DType::F32)?.to_vec2::<f32>()?;
         let q = q.to_dtype(DType::F32)?.to_vec2::<f32>()?;
@@ -536,18 +531,11 @@ impl LearnedScorer {
 
 impl RewardScorer for LearnedScorer {
     /// Samples of equal length are scored in one batch; results keep the input order.
-    fn score(
+    fn score_samples(
         &self,
         frames: &[Vec<FrameRgb>],
         instructions: &[String],
     ) -> anyhow::Result<Vec<FrameScores>> {
-        if frames.len() != instructions.len() {
-            anyhow::bail!(
-                "LearnedScorer: {} frame sequences but {} instructions",
-                frames.len(),
-                instructions.len()
-            );
-        }
         let mut out: Vec<Option<FrameScores>> = vec![None; frames.len()];
         let mut lens: Vec<usize> = frames.iter().map(Vec::len).collect();
         lens.sort_unstable();
@@ -558,7 +546,8 @@ impl RewardScorer for LearnedScorer {
                 .collect();
             let f: Vec<Vec<FrameRgb>> = idx.iter().map(|&i| frames[i].clone()).collect();
             let s: Vec<String> = idx.iter().map(|&i| instructions[i].clone()).collect();
-            for (i, sc) in idx.into_iter().zip(self.predict(&f, &s)?) {
+            let (f, text) = self.inputs(&f, &s)?;
+            for (i, sc) in idx.into_iter().zip(self.predict(&f, &text)?) {
                 out[i] = Some(sc);
             }
         }

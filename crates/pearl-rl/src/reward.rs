@@ -56,11 +56,27 @@ pub struct FrameScores {
 /// (paper: Robometer-4B). `frames[s]` are the ordered frames of sample `s`, `instructions[s]`
 /// its instruction; the result has one [`FrameScores`] per sample, one entry per frame.
 pub trait RewardScorer: Send + Sync {
-    fn score(
+    /// [`Self::score`] after its check that every sample has one instruction.
+    fn score_samples(
         &self,
         frames: &[Vec<FrameRgb>],
         instructions: &[String],
     ) -> anyhow::Result<Vec<FrameScores>>;
+
+    /// Scores each sample; errors unless `frames` and `instructions` have the same length.
+    fn score(
+        &self,
+        frames: &[Vec<FrameRgb>],
+        instructions: &[String],
+    ) -> anyhow::Result<Vec<FrameScores>> {
+        anyhow::ensure!(
+            frames.len() == instructions.len(),
+            "reward scorer: {} frame sequences but {} instructions",
+            frames.len(),
+            instructions.len()
+        );
+        self.score_samples(frames, instructions)
+    }
 }
 
 /// Paper App. B.3: `r_k = p^prog_{H_judge} + lambda_succ p^succ_{H_judge}` (final retained frame).

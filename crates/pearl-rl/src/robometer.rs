@@ -151,20 +151,15 @@ impl RobometerClient {
         }
         Ok(h)
     }
+}
 
+impl RewardScorer for RobometerClient {
     /// `POST /evaluate_batch_npy` for progress samples; per-frame progress and success.
-    pub fn evaluate(
+    fn score_samples(
         &self,
         frames: &[Vec<FrameRgb>],
         instructions: &[String],
     ) -> anyhow::Result<Vec<FrameScores>> {
-        if frames.len() != instructions.len() {
-            anyhow::bail!(
-                "Robometer: {} frame sequences but {} instructions",
-                frames.len(),
-                instructions.len()
-            );
-        }
         if frames.is_empty() {
             return Ok(vec![]);
         }
@@ -185,16 +180,6 @@ impl RobometerClient {
         let text = self.body(&url, r)?;
         let lens: Vec<usize> = frames.iter().map(Vec::len).collect();
         parse_reply(&text, &lens).map_err(|e| anyhow::anyhow!("Robometer server {url}: {e}"))
-    }
-}
-
-impl RewardScorer for RobometerClient {
-    fn score(
-        &self,
-        frames: &[Vec<FrameRgb>],
-        instructions: &[String],
-    ) -> anyhow::Result<Vec<FrameScores>> {
-        self.evaluate(frames, instructions)
     }
 }
 

@@ -92,6 +92,21 @@ impl Checkpoint {
         })
     }
 
+    /// `pearl info --checkpoint`'s description: [`pearl_model::info::info_json`] of the config
+    /// with a `checkpoint` object (`dir`, `step`, `format`, `frozen` sources, `vocab_size`).
+    pub fn info_json(&self) -> anyhow::Result<serde_json::Value> {
+        let m = checkpoint::read_manifest(&self.dir)?;
+        let mut info = pearl_model::info::info_json(&self.config)?;
+        info["checkpoint"] = serde_json::json!({
+            "dir": self.dir,
+            "step": m.step,
+            "format": m.format,
+            "frozen": m.frozen,
+            "vocab_size": self.tokenizer.vocab_size(),
+        });
+        Ok(info)
+    }
+
     /// The policy weights (every tensor frozen), in f32 on `dev`.
     pub fn load_model(&self, dev: &Device) -> anyhow::Result<PearlPolicy> {
         let loaded = checkpoint::load(&self.dir, Some(&self.config), |_| false, DType::F32, dev)

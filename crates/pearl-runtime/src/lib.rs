@@ -10,6 +10,7 @@
 //! * [`Postprocessor`]: normalised actions -> robot units.
 //! * [`Policy`]: both around the model's forward, with a fixed `K` and seed; implements
 //!   [`pearl_serve::PolicyRunner`], so `pearl_serve::serve(Arc::new(policy), ..)` serves it.
+//! * [`smoke`]: chunks on generated observations (`pearl act`).
 //!
 //! ```no_run
 //! use candle_core::Device;
@@ -31,6 +32,7 @@
 mod checkpoint;
 mod policy;
 mod processor;
+pub mod smoke;
 
 pub use checkpoint::{Checkpoint, PromptIds};
 pub use pearl_model::PearlConfig;

@@ -472,7 +472,7 @@ fn serving_sees_the_training_pixels() -> anyhow::Result<()> {
         max_image_side: 1024,
     };
     for row in 0..3 {
-        let trained = builder.build(row, &mut Rng::new(0))?.images;
+        let trained = builder.build(row, &mut Rng::new(0))?.buffers.images;
         // The request a client sends: the raw frames, the state, the prompt.
         let mut map = vec![];
         for (key, name) in cfg.cameras.iter().zip(&meta.cameras) {

@@ -12,16 +12,7 @@ struct Mock;
 
 impl PolicyRunner for Mock {
     fn metadata(&self) -> ServerMetadata {
-        ServerMetadata {
-            action_horizon: 8,
-            action_dim: 7,
-            k: 4,
-            state_dim: 8,
-            history: 8,
-            image_size: 224,
-            cameras: vec!["image".into(), "wrist_image".into()],
-            model: "mock".into(),
-        }
+        ServerMetadata::libero("mock")
     }
 
     fn infer_batch(&self, batch: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {

@@ -21,7 +21,7 @@ use std::time::Duration;
 
 pub use batcher::StatsSnapshot;
 pub use error::{BadRequest, MsgpackError, ServeError};
-pub use server::{serve, serve_with_shutdown, spawn, ServerHandle};
+pub use server::{bind, serve, serve_blocking, serve_with_shutdown, spawn, ServerHandle};
 pub use types::{ImageU8, Observation, PolicyInput, PolicyRunner, ServerMetadata};
 
 /// Server limits and batching knobs.

@@ -7,6 +7,7 @@ use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
+use anyhow::Context as _;
 use axum::body::{Body, Bytes};
 use axum::extract::ws::{CloseFrame, Message, WebSocket, WebSocketUpgrade};
 use axum::extract::State;
@@ -489,6 +490,29 @@ fn router(st: Arc<AppState>) -> Router {
         .with_state(st)
 }
 
+/// A listener on `host:port` (port 0: any free port); the error names the address.
+pub async fn bind(host: &str, port: u16) -> anyhow::Result<TcpListener> {
+    TcpListener::bind((host, port))
+        .await
+        .with_context(|| format!("cannot listen on {host}:{port}"))
+}
+
+/// [`serve`] on `host:port` from synchronous code, on a tokio runtime of its own;
+/// `on_listening` is told the bound address before the first connection is accepted.
+pub fn serve_blocking(
+    runner: Arc<dyn PolicyRunner>,
+    cfg: ServerConfig,
+    host: &str,
+    port: u16,
+    on_listening: impl FnOnce(SocketAddr),
+) -> anyhow::Result<()> {
+    tokio::runtime::Runtime::new()?.block_on(async move {
+        let listener = bind(host, port).await?;
+        on_listening(listener.local_addr()?);
+        serve(runner, cfg, listener).await
+    })
+}
+
 /// Serves until the process ends. See [`serve_with_shutdown`].
 pub async fn serve(
     runner: Arc<dyn PolicyRunner>,
@@ -662,16 +686,7 @@ mod tests {
 
     #[test]
     fn metadata_frame_decodes() {
-        let meta = ServerMetadata {
-            action_horizon: 8,
-            action_dim: 7,
-            k: 4,
-            state_dim: 8,
-            history: 8,
-            image_size: 224,
-            cameras: vec!["image".into(), "wrist_image".into()],
-            model: "m".into(),
-        };
+        let meta = ServerMetadata::libero("m");
         let b = metadata_frame(&meta, &ServerConfig::default()).unwrap();
         let Value::Map(m) = msgpack::decode(&b, DecodeLimits::default()).unwrap() else {
             panic!("not a map")

@@ -92,6 +92,22 @@ pub struct ServerMetadata {
 }
 
 impl ServerMetadata {
+    /// OpenVLA-OFT's LIBERO shapes (chunks of 8 actions of 7 values, 8-D state with an 8-step
+    /// history, 224 px `image` and `wrist_image` cameras) with `K = 4`: for mock policies and
+    /// protocol examples.
+    pub fn libero(model: impl Into<String>) -> Self {
+        Self {
+            action_horizon: 8,
+            action_dim: 7,
+            k: 4,
+            state_dim: 8,
+            history: 8,
+            image_size: 224,
+            cameras: vec!["image".into(), "wrist_image".into()],
+            model: model.into(),
+        }
+    }
+
     /// Checks the numbers are usable (all positive, at least one camera).
     pub fn validate(&self) -> anyhow::Result<()> {
         anyhow::ensure!(

@@ -269,13 +269,15 @@ pub struct WmEvalRun {
     pub eval: WmEvalConfig,
     /// Write `wm_eval.json` and `wm_eval.png` (real | imagined futures) here.
     pub out: Option<std::path::PathBuf>,
+    /// Where the world model (and the policy) run.
+    pub device: candle_core::Device,
 }
 
 /// [`evaluate`] the world model of `r.world_model` on the held-out episodes of `r.dataset`
 /// (with the plan sensitivity of `r.policy`, which must have been trained on that dataset);
 /// with `r.out`, write `wm_eval.json` and the figure `wm_eval.png` (up to 8 samples) there.
 pub fn run(r: &WmEvalRun) -> anyhow::Result<WmEvalReport> {
-    let dev = candle_core::Device::Cpu;
+    let dev = r.device.clone();
     let (cfg, uwm) = crate::stages::world_model::load_world_model(&r.world_model, &dev)?;
     let mut sa = crate::stages::StageArgs::new(
         &cfg.preset,

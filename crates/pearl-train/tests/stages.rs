@@ -267,7 +267,7 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     // Row n is the first frame of the second dataset: same content as row 0 here.
     let s0 = b.build(0, &mut Rng::new(0))?;
     let sn = b.build(n, &mut Rng::new(0))?;
-    assert_eq!(s0.future, sn.future);
+    assert_eq!(s0.buffers.future, sn.buffers.future);
     assert!(
         b.build(2 * n, &mut Rng::new(0)).is_err(),
         "past the last dataset"
@@ -333,6 +333,18 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     assert!(report.imagined_mse.is_finite() && report.imagined_mse > 0.0);
     assert!(report.copy_current_mse.is_finite() && report.vae_recon_mse.is_finite());
     assert!(report.plan_sensitivity.is_none(), "no policy given");
+    // Per-view figures average to the overall ones (both views weigh the same).
+    for (per_view, all) in [
+        (&report.vae_recon_mse_per_view, report.vae_recon_mse),
+        (&report.imagined_mse_per_view, report.imagined_mse),
+    ] {
+        assert_eq!(per_view.len(), 2);
+        let mean = per_view.iter().sum::<f64>() / 2.0;
+        assert!(
+            (mean - all).abs() < 1e-9 * all.max(1.0),
+            "{per_view:?} vs {all}"
+        );
+    }
     Ok(())
 }
 
@@ -340,7 +352,7 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
 struct Brightness;
 
 impl pearl_rl::RewardScorer for Brightness {
-    fn score(
+    fn score_samples(
         &self,
         frames: &[Vec<pearl_rl::FrameRgb>],
         _instructions: &[String],

@@ -1,3 +1,5 @@
+//! `pearl info`: parameter counts, schedule and shapes of a preset or a checkpoint.
+
 use std::path::PathBuf;
 
 use clap::Args;
@@ -19,30 +21,24 @@ pub struct InfoArgs {
 }
 
 pub fn run(a: InfoArgs) -> anyhow::Result<()> {
-    let (cfg, ckpt) = match &a.checkpoint {
+    let (cfg, info) = match &a.checkpoint {
         Some(dir) => {
             let c = pearl_runtime::Checkpoint::open(dir)?;
-            let m = pearl_model::checkpoint::read_manifest(&c.dir)?;
-            let j = serde_json::json!({
-                "dir": c.dir,
-                "step": m.step,
-                "format": m.format,
-                "frozen": m.frozen,
-                "vocab_size": c.tokenizer.vocab_size(),
-            });
-            (c.config, Some(j))
+            let info = c.info_json()?;
+            (c.config, info)
         }
-        None => (PearlConfig::preset(&a.preset)?, None),
+        None => {
+            let cfg = PearlConfig::preset(&a.preset)?;
+            let info = info_json(&cfg)?;
+            (cfg, info)
+        }
     };
-    let mut info = info_json(&cfg)?;
-    if let Some(j) = &ckpt {
-        info["checkpoint"] = j.clone();
-    }
+    let ckpt = info.get("checkpoint");
     if a.json {
         println!("{}", serde_json::to_string_pretty(&info)?);
         return Ok(());
     }
-    match &ckpt {
+    match ckpt {
         Some(j) => println!(
             "checkpoint {} (step {}, preset {})",
             j["dir"].as_str().unwrap_or("?"),
@@ -68,7 +64,7 @@ pub fn run(a: InfoArgs) -> anyhow::Result<()> {
         info["image_size"],
         info["cameras"]
     );
-    if let Some(j) = &ckpt {
+    if let Some(j) = ckpt {
         println!("frozen {}", j["frozen"]);
     }
     Ok(())

@@ -1,4 +1,5 @@
 pub mod act;
+pub mod args;
 pub mod bench;
 pub mod data;
 pub mod eval;

@@ -6,9 +6,15 @@ use std::path::PathBuf;
 use clap::Args;
 use pearl_rl::scorer_from_spec;
 use pearl_train::stages::rl::{RlOverrides, RlRun, ScoreOptions};
-use pearl_train::stages::RunSettings;
+
+use super::args::{DeviceArg, LoaderRunArgs};
 
 #[derive(Args)]
+#[command(
+    mut_arg("log_every", |a| a.default_value("5")),
+    mut_arg("ckpt_every", |a| a.default_value("50")),
+    mut_arg("val_every", |a| a.default_value("50"))
+)]
 pub struct RlArgs {
     /// The supervised run (or its `checkpoint/`) to start from.
     #[arg(long)]
@@ -19,16 +25,11 @@ pub struct RlArgs {
     /// Optimizer steps (paper: 2000), one rollout buffer each.
     #[arg(long)]
     pub steps: u64,
-    #[arg(long)]
-    pub out: PathBuf,
     /// `learned:RUN_DIR` (a `pearl train-reward` run) or `robometer:http://HOST:PORT`.
     #[arg(long)]
     pub scorer: String,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
-    /// Continue from the checkpoint of this run directory.
-    #[arg(long)]
-    pub resume: Option<PathBuf>,
+    #[command(flatten)]
+    pub run: LoaderRunArgs,
     /// Task samples per rollout buffer B (paper: 8).
     #[arg(long)]
     pub batch_size: Option<usize>,
@@ -44,20 +45,10 @@ pub struct RlArgs {
     /// Batches of frozen SFT rollouts for the c_k estimate.
     #[arg(long, default_value_t = 8)]
     pub c_batches: usize,
-    #[arg(long, default_value_t = 5)]
-    pub log_every: u64,
-    #[arg(long, default_value_t = 50)]
-    pub ckpt_every: u64,
-    #[arg(long, default_value_t = 50)]
-    pub val_every: u64,
-    #[arg(long, default_value_t = 2)]
-    pub workers: usize,
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
 }
 
 pub fn run(x: RlArgs) -> anyhow::Result<()> {
-    let dev = super::train::device(&x.device)?;
+    let run = x.run.settings(x.steps)?;
     let rl = RlOverrides {
         config: x.config,
         batch: x.batch_size,
@@ -65,18 +56,7 @@ pub fn run(x: RlArgs) -> anyhow::Result<()> {
         h_judge: x.h_judge,
     }
     .config(x.steps)?;
-    let run = RunSettings {
-        out: x.out.clone(),
-        steps: x.steps,
-        resume: x.resume,
-        seed: x.seed,
-        log_every: x.log_every,
-        ckpt_every: x.ckpt_every,
-        val_every: x.val_every,
-        workers: x.workers,
-        device: dev.clone(),
-    };
-    let scorer = scorer_from_spec(&x.scorer, &dev)?;
+    let scorer = scorer_from_spec(&x.scorer, &run.device)?;
     if run.resume.is_none() {
         eprintln!(
             "estimating c_k on {} batches of frozen SFT rollouts",
@@ -91,7 +71,7 @@ pub fn run(x: RlArgs) -> anyhow::Result<()> {
         r.wm_calls_per_sample()
     );
     let ckpt = r.train()?;
-    for p in pearl_train::plot::plot_run(&x.out)? {
+    for p in pearl_train::plot::plot_run(&run.out)? {
         eprintln!("plot: {}", p.display());
     }
     eprintln!("checkpoint: {}", ckpt.display());
@@ -121,12 +101,15 @@ pub struct RlScoreArgs {
     /// Where the data set-up writes its statistics / tokenizer (compared with the checkpoint's).
     #[arg(long, default_value = "runs/rl_score")]
     pub out: PathBuf,
+    #[command(flatten)]
+    pub device: DeviceArg,
 }
 
 /// `pearl rl-score`: mean process reward of a checkpoint's own final plan on held-out samples
 /// (the quantity CRG-PRL raises, measured without exploration), printed as JSON.
 pub fn run_score(x: RlScoreArgs) -> anyhow::Result<()> {
-    let scorer = scorer_from_spec(&x.scorer, &candle_core::Device::Cpu)?;
+    let device = x.device.device()?;
+    let scorer = scorer_from_spec(&x.scorer, &device)?;
     let o = ScoreOptions {
         checkpoint: x.checkpoint,
         dataset: x.dataset,
@@ -135,6 +118,7 @@ pub fn run_score(x: RlScoreArgs) -> anyhow::Result<()> {
         h_judge: x.h_judge,
         seed: x.seed,
         out: x.out,
+        device,
     };
     let report = pearl_train::stages::rl::score(&o, scorer)?;
     println!("{}", serde_json::to_string_pretty(&report)?);

@@ -4,23 +4,55 @@ use std::path::PathBuf;
 use std::sync::Arc;
 
 use anyhow::Context;
-use candle_core::Device;
 use clap::Args;
 use pearl_model::PearlConfig;
 use pearl_runtime::Policy;
 use pearl_serve::ServerConfig;
 
+use super::args::DeviceArg;
+
+/// The policy of `serve`, `eval` and `act`: a checkpoint's, or freshly initialised weights.
 #[derive(Args, Clone)]
-pub struct ServeArgs {
+pub struct PolicyArgs {
     /// A Pearl checkpoint directory (a run's `checkpoint/`, or the run directory itself).
     #[arg(long)]
     pub checkpoint: Option<PathBuf>,
-    /// Preset for `--random-init`.
+    /// Preset of the freshly initialised weights (`--random-init`).
     #[arg(long, default_value = "small")]
     pub preset: String,
-    /// Serve freshly initialised weights (tests, protocol checks).
+    /// Freshly initialised (seeded) `--preset` weights (tests, protocol checks).
     #[arg(long)]
     pub random_init: bool,
+    /// Seed of the weights of `--random-init` and of the plan noise and rollout template (the
+    /// same observation gives the same chunk).
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Refinement rounds K (default: the checkpoint's or the preset's).
+    #[arg(long)]
+    pub k: Option<usize>,
+    #[command(flatten)]
+    pub device: DeviceArg,
+}
+
+impl PolicyArgs {
+    /// `--checkpoint`'s policy with `--seed` and `--k`.
+    pub fn checkpoint_policy(&self, dir: &std::path::Path) -> anyhow::Result<Policy> {
+        self.with_seed_and_k(Policy::from_checkpoint(dir, &self.device.device()?)?)
+    }
+
+    fn with_seed_and_k(&self, policy: Policy) -> anyhow::Result<Policy> {
+        let policy = policy.with_seed(self.seed);
+        match self.k {
+            Some(k) => policy.with_k(k).context("--k"),
+            None => Ok(policy),
+        }
+    }
+}
+
+#[derive(Args, Clone)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub policy: PolicyArgs,
     /// Action dimension for `--random-init` (LIBERO 7, Meta-World 4).
     #[arg(long)]
     pub action_dim: Option<usize>,
@@ -31,12 +63,6 @@ pub struct ServeArgs {
     pub host: String,
     #[arg(long, default_value_t = 8000)]
     pub port: u16,
-    /// Refinement rounds K (default: the checkpoint's).
-    #[arg(long)]
-    pub k: Option<usize>,
-    /// Seed of the plan noise and rollout template (the same observation gives the same chunk).
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
     /// Longest wait for more requests to batch, in milliseconds.
     #[arg(long, default_value_t = 2)]
     pub batch_wait_ms: u64,
@@ -51,46 +77,35 @@ pub struct ServeArgs {
 }
 
 impl ServeArgs {
-    /// The policy these flags name (`pearl_runtime::Policy`, on the CPU).
+    /// The policy these flags name (`pearl_runtime::Policy`).
     pub fn policy(&self) -> anyhow::Result<Policy> {
-        let device = Device::Cpu;
-        let policy = if let Some(dir) = &self.checkpoint {
-            Policy::from_checkpoint(dir, &device)?
-        } else if self.random_init {
-            let cfg = PearlConfig::preset(&self.preset)?;
-            let (ad, sd) = (cfg.action_head.action_dim, cfg.proprio.state_dim);
-            let cfg = cfg.with_dims(self.action_dim.unwrap_or(ad), self.state_dim.unwrap_or(sd));
-            Policy::random_init(cfg, self.seed, &device)?
-        } else {
-            anyhow::bail!("give --checkpoint DIR or --random-init");
-        };
-        let policy = policy.with_seed(self.seed);
-        match self.k {
-            Some(k) => policy.with_k(k).context("--k"),
-            None => Ok(policy),
+        let p = &self.policy;
+        if let Some(dir) = &p.checkpoint {
+            return p.checkpoint_policy(dir);
+        }
+        anyhow::ensure!(p.random_init, "give --checkpoint DIR or --random-init");
+        let cfg = PearlConfig::preset(&p.preset)?;
+        let (ad, sd) = (cfg.action_head.action_dim, cfg.proprio.state_dim);
+        let cfg = cfg.with_dims(self.action_dim.unwrap_or(ad), self.state_dim.unwrap_or(sd));
+        p.with_seed_and_k(Policy::random_init(cfg, p.seed, &p.device.device()?)?)
+    }
+
+    /// The batching and limits these flags set.
+    fn server_config(&self) -> ServerConfig {
+        ServerConfig {
+            batch_wait: std::time::Duration::from_millis(self.batch_wait_ms),
+            max_batch: self.max_batch.max(1),
+            max_request_bytes: self.max_request_bytes,
+            idle_timeout: std::time::Duration::from_secs(self.idle_timeout_s.max(1)),
+            ..ServerConfig::default()
         }
     }
 }
 
 pub fn run(a: ServeArgs) -> anyhow::Result<()> {
     let runner = Arc::new(a.policy()?);
-    let cfg = ServerConfig {
-        batch_wait: std::time::Duration::from_millis(a.batch_wait_ms),
-        max_batch: a.max_batch.max(1),
-        max_request_bytes: a.max_request_bytes,
-        idle_timeout: std::time::Duration::from_secs(a.idle_timeout_s.max(1)),
-        ..ServerConfig::default()
-    };
-    let rt = tokio::runtime::Runtime::new()?;
-    rt.block_on(async move {
-        let listener = tokio::net::TcpListener::bind((a.host.as_str(), a.port))
-            .await
-            .with_context(|| format!("cannot listen on {}:{}", a.host, a.port))?;
-        eprintln!(
-            "pearl serve: listening on {} (K = {})",
-            listener.local_addr()?,
-            runner.k()
-        );
-        pearl_serve::serve(runner, cfg, listener).await
+    let k = runner.k();
+    pearl_serve::serve_blocking(runner, a.server_config(), &a.host, a.port, |addr| {
+        eprintln!("pearl serve: listening on {addr} (K = {k})")
     })
 }

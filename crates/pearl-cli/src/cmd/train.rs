@@ -5,7 +5,9 @@ use std::path::{Path, PathBuf};
 use clap::Args;
 use pearl_train::stages::runner::checkpoint_dir;
 use pearl_train::stages::sft::SftOptions;
-use pearl_train::stages::{RunSettings, StageArgs};
+use pearl_train::stages::StageArgs;
+
+use super::args::LoaderRunArgs;
 
 #[derive(Args, Clone)]
 pub struct CommonArgs {
@@ -19,14 +21,8 @@ pub struct CommonArgs {
     /// Optimizer steps in total (a resumed run continues up to this step).
     #[arg(long)]
     pub steps: u64,
-    /// Run directory (metrics.jsonl, checkpoint/, plots).
-    #[arg(long)]
-    pub out: PathBuf,
-    /// Continue from the checkpoint of this run directory.
-    #[arg(long)]
-    pub resume: Option<PathBuf>,
-    #[arg(long, default_value_t = 0)]
-    pub seed: u64,
+    #[command(flatten)]
+    pub run: LoaderRunArgs,
     /// Batch size (default: the config's, 32).
     #[arg(long)]
     pub batch_size: Option<usize>,
@@ -36,23 +32,11 @@ pub struct CommonArgs {
     /// LR warm-up steps (default: the config's, 200).
     #[arg(long)]
     pub warmup: Option<u64>,
-    #[arg(long, default_value_t = 10)]
-    pub log_every: u64,
-    #[arg(long, default_value_t = 500)]
-    pub ckpt_every: u64,
-    #[arg(long, default_value_t = 100)]
-    pub val_every: u64,
     /// JSON file with a whole `UwmConfig` replacing the preset's world-model section
     /// (`train-vae`, `train-wm`: e.g. other sizes; `train-wm` still takes the codec from the VAE
     /// run, `train` the whole section from the world-model run).
     #[arg(long)]
     pub world_model_config: Option<PathBuf>,
-    /// Data-loading threads.
-    #[arg(long, default_value_t = 2)]
-    pub workers: usize,
-    /// `cpu` (default) or `cuda` (needs the `cuda` build feature).
-    #[arg(long, default_value = "cpu")]
-    pub device: String,
 }
 
 #[derive(Args)]
@@ -104,36 +88,9 @@ fn precision(name: &str) -> anyhow::Result<candle_core::DType> {
     }
 }
 
-pub fn device(name: &str) -> anyhow::Result<candle_core::Device> {
-    match name {
-        "cpu" => Ok(candle_core::Device::Cpu),
-        "cuda" => {
-            #[cfg(feature = "cuda")]
-            {
-                Ok(candle_core::Device::new_cuda(0)?)
-            }
-            #[cfg(not(feature = "cuda"))]
-            {
-                anyhow::bail!("this binary was built without CUDA: rebuild with `--features cuda`")
-            }
-        }
-        other => anyhow::bail!("unknown device `{other}` (cpu or cuda)"),
-    }
-}
-
 impl CommonArgs {
     fn stage_args(&self) -> anyhow::Result<StageArgs> {
-        let run = RunSettings {
-            out: self.out.clone(),
-            steps: self.steps,
-            resume: self.resume.clone(),
-            seed: self.seed,
-            log_every: self.log_every,
-            ckpt_every: self.ckpt_every,
-            val_every: self.val_every,
-            workers: self.workers,
-            device: device(&self.device)?,
-        };
+        let run = self.run.settings(self.steps)?;
         let mut a = StageArgs::from_run(&self.preset, &self.dataset, &run)?;
         a.batch_size = self.batch_size;
         a.lr = self.lr;

@@ -5,6 +5,8 @@ use std::path::PathBuf;
 use clap::Args;
 use pearl_train::wm_eval::{WmEvalConfig, WmEvalRun};
 
+use super::args::DeviceArg;
+
 #[derive(Args)]
 pub struct WmEvalArgs {
     /// A finished `train-wm` run directory.
@@ -31,6 +33,8 @@ pub struct WmEvalArgs {
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
+    #[command(flatten)]
+    pub device: DeviceArg,
 }
 
 pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
@@ -45,6 +49,7 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
             ..WmEvalConfig::default()
         },
         out: a.out,
+        device: a.device.device()?,
     };
     let report = pearl_train::wm_eval::run(&r)?;
     if let Some(out) = &r.out {

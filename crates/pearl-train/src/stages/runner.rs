@@ -159,6 +159,22 @@ impl Optimisation {
     }
 }
 
+/// Write `tensors` as `dir/weights_file` and `cfg` as `dir/config.json`: the checkpoint of a
+/// stage whose artifacts are its weights and the config (`train-vae`, `train-wm`).
+pub fn save_weights_and_config(
+    dir: &Path,
+    weights_file: &str,
+    tensors: &std::collections::HashMap<String, Tensor>,
+    cfg: &pearl_model::PearlConfig,
+) -> anyhow::Result<()> {
+    candle_core::safetensors::save(tensors, dir.join(weights_file))?;
+    std::fs::write(
+        dir.join(pearl_model::checkpoint::CONFIG_FILE),
+        cfg.to_json()?,
+    )?;
+    Ok(())
+}
+
 /// Where a run keeps its latest checkpoint.
 pub fn checkpoint_dir(run_dir: &Path) -> PathBuf {
     run_dir.join(CHECKPOINT_DIR)

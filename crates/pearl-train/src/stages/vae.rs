@@ -11,7 +11,7 @@ use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 use pearl_world_model::{CodecConfig, SmallVae};
 
-use super::runner::{Optimisation, Stage, StepLoss};
+use super::runner::{save_weights_and_config, Optimisation, Stage, StepLoss};
 use super::StageArgs;
 
 pub const VAE_FILE: &str = "vae.safetensors";
@@ -82,9 +82,7 @@ impl Stage for VaeStage {
         Ok(self.vae.loss(&Self::frames(b)?, rng)?.recon)
     }
     fn save(&self, dir: &Path, _step: u64) -> anyhow::Result<()> {
-        candle_core::safetensors::save(&self.store.trainable_tensors(), dir.join(VAE_FILE))?;
-        std::fs::write(dir.join(CONFIG_FILE), self.cfg.to_json()?)?;
-        Ok(())
+        save_weights_and_config(dir, VAE_FILE, &self.store.trainable_tensors(), &self.cfg)
     }
 }
 

@@ -8,13 +8,12 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Tensor};
 use pearl_data::BatchTensors;
-use pearl_model::checkpoint::CONFIG_FILE;
 use pearl_model::PearlConfig;
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 use pearl_world_model::{LatentWorldModel, SmallVae, Uwm};
 
-use super::runner::{checkpoint_dir, Optimisation, Stage, StepLoss};
+use super::runner::{checkpoint_dir, save_weights_and_config, Optimisation, Stage, StepLoss};
 use super::vae::{VAE_FILE, VAE_PREFIX};
 
 pub const WORLD_MODEL_FILE: &str = "world_model.safetensors";
@@ -115,9 +114,7 @@ impl Stage for WorldModelStage {
     fn save(&self, dir: &Path, _step: u64) -> anyhow::Result<()> {
         let mut all = self.store.trainable_tensors();
         all.extend(self.store.frozen());
-        candle_core::safetensors::save(&all, dir.join(WORLD_MODEL_FILE))?;
-        std::fs::write(dir.join(CONFIG_FILE), self.cfg.to_json()?)?;
-        Ok(())
+        save_weights_and_config(dir, WORLD_MODEL_FILE, &all, &self.cfg)
     }
 }
 

@@ -179,6 +179,8 @@ pub struct ScoreOptions {
     pub seed: u64,
     /// Where the data set-up writes its statistics / tokenizer (compared with the checkpoint's).
     pub out: PathBuf,
+    /// Where the policy runs.
+    pub device: candle_core::Device,
 }
 
 /// `pearl rl-score`'s result.
@@ -195,7 +197,7 @@ pub struct ScoreReport {
 /// Mean process reward of a checkpoint's own final plan ([`RlStage::final_reward`]) on
 /// held-out samples of `o.dataset`: the quantity CRG-PRL raises, measured without exploration.
 pub fn score(o: &ScoreOptions, scorer: Box<dyn RewardScorer>) -> anyhow::Result<ScoreReport> {
-    let dev = candle_core::Device::Cpu;
+    let dev = o.device.clone();
     let ckpt = Checkpoint::open(&o.checkpoint)?;
     let mut a = StageArgs::new(&ckpt.config.preset, o.dataset.clone(), 1, o.out.clone());
     a.seed = o.seed;

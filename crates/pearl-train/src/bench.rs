@@ -1,0 +1,300 @@
+//! `pearl bench`: policy-query latency and effective throughput `H * 1000 / latency`, shaped
+//! like paper Table 8, with the share of time in backbone / world model / RefineNet (+ the
+//! FutureEncoder and composer) / action head; or the wall time of supervised training steps.
+
+use std::path::PathBuf;
+use std::time::Instant;
+
+use candle_core::{DType, Device};
+use pearl_model::params::trainable_sft;
+use pearl_model::synthetic::synthetic_input;
+use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
+use pearl_nn::optim::{clip_grad_norm, vars_of, AdamW, AdamWConfig};
+use pearl_nn::rng::Rng;
+use pearl_nn::store::ParamStore;
+use pearl_runtime::Policy;
+
+/// Prompt tokens of the synthetic observations.
+const PROMPT_TOKENS: usize = 16;
+/// Untimed queries before each setting's timed ones.
+const WARMUP_QUERIES: usize = 2;
+
+/// The settings `pearl bench` measures: every (horizon, `K`, batch) combination.
+#[derive(Clone, Debug)]
+pub struct BenchSpec {
+    pub preset: String,
+    /// Time this checkpoint's policy (a run directory or its `checkpoint/`) instead of freshly
+    /// initialised `preset` weights; its own chunk length is measured (`horizons` unused).
+    pub checkpoint: Option<PathBuf>,
+    pub ks: Vec<usize>,
+    pub horizons: Vec<usize>,
+    pub batches: Vec<usize>,
+    /// Timed queries (or training steps) per setting, at least 1.
+    pub iters: usize,
+    pub device: Device,
+}
+
+/// Milliseconds per stage of one query, or (in [`QueryTiming::share`]) percent of the total.
+#[derive(Default, Clone, Copy, Debug, PartialEq)]
+pub struct StageTimes {
+    pub backbone: f64,
+    pub world_model: f64,
+    pub refine: f64,
+    pub head: f64,
+}
+
+impl StageTimes {
+    pub fn total(&self) -> f64 {
+        self.backbone + self.world_model + self.refine + self.head
+    }
+
+    fn add(&mut self, o: &StageTimes) {
+        self.backbone += o.backbone;
+        self.world_model += o.world_model;
+        self.refine += o.refine;
+        self.head += o.head;
+    }
+
+    fn percent(&self) -> StageTimes {
+        let p = |x: f64| 100.0 * x / self.total();
+        StageTimes {
+            backbone: p(self.backbone),
+            world_model: p(self.world_model),
+            refine: p(self.refine),
+            head: p(self.head),
+        }
+    }
+}
+
+/// One row of the query table.
+#[derive(Clone, Debug, PartialEq)]
+pub struct QueryTiming {
+    pub k: usize,
+    pub horizon: usize,
+    pub batch: usize,
+    pub median_ms: f64,
+    pub p90_ms: f64,
+    /// Percent of the summed time of the timed queries in each stage.
+    pub share: StageTimes,
+}
+
+impl QueryTiming {
+    /// Actions per second of one client: `H * 1000 / median latency`.
+    pub fn throughput_hz(&self) -> f64 {
+        self.horizon as f64 * 1000.0 / self.median_ms
+    }
+}
+
+/// One row of the training-step table.
+#[derive(Clone, Debug, PartialEq)]
+pub struct TrainStepTiming {
+    pub k: usize,
+    pub horizon: usize,
+    pub batch: usize,
+    pub median_ms: f64,
+    pub p90_ms: f64,
+}
+
+fn ms(t: Instant) -> f64 {
+    t.elapsed().as_secs_f64() * 1e3
+}
+
+/// The `q` quantile (nearest rank) of `v`, sorted in place.
+fn quantile(v: &mut [f64], q: f64) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    let i = ((v.len() - 1) as f64 * q).round() as usize;
+    v[i]
+}
+
+/// One inference query, timed per stage (same computation as `PearlPolicy::forward`).
+fn timed_query(
+    policy: &PearlPolicy,
+    input: &PolicyInput,
+    k: usize,
+    rng: &mut Rng,
+) -> anyhow::Result<StageTimes> {
+    let mut s = StageTimes::default();
+    let t = Instant::now();
+    let (z_vis, z_tilde0) = policy.encode(input, false)?;
+    let loop_ = policy.refinement();
+    let eps = rng.randn(z_tilde0.shape(), DType::F32, z_tilde0.device())?;
+    let mut z = loop_.schedule.init_plan(&z_tilde0, &eps)?;
+    let _ = z.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+    s.backbone = ms(t);
+    let t = Instant::now();
+    let q_anchor = loop_.composer.anchor(&z_vis, false)?;
+    let noise = policy.rollout_noise(z.dim(0)?, rng, DType::F32)?;
+    s.refine += ms(t);
+    let wm = policy.world_model().as_ref();
+    for r in 0..k {
+        let t = Instant::now();
+        let q = loop_.composer.query(&q_anchor, &z, r, false)?;
+        s.refine += ms(t);
+        let t = Instant::now();
+        let o = loop_.imagine(wm, &q, &noise, false)?;
+        let _ = o.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+        s.world_model += ms(t);
+        let t = Instant::now();
+        let summary = loop_.summarize(&o, false)?;
+        let delta = loop_.residual(&z_vis, &z, &summary, r, false)?;
+        z = loop_.schedule.write_back_update(&z, &delta, r)?;
+        let _ = z.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+        s.refine += ms(t);
+    }
+    let t = Instant::now();
+    let a = policy.action_head().forward_t(&z, false)?;
+    let _ = a.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+    s.head = ms(t);
+    Ok(s)
+}
+
+/// Query latency of `policy` with `k` rounds on batches of `batch` synthetic observations.
+fn query_timing(
+    policy: &Policy,
+    k: usize,
+    batch: usize,
+    iters: usize,
+    dev: &Device,
+) -> anyhow::Result<QueryTiming> {
+    let (cfg, model) = (policy.config(), policy.model());
+    let mut rng = Rng::new(1);
+    let input = synthetic_input(cfg, batch, PROMPT_TOKENS, &mut rng, dev)?;
+    for _ in 0..WARMUP_QUERIES {
+        timed_query(model, &input, k, &mut rng)?;
+    }
+    let mut lat = vec![];
+    let mut tot = StageTimes::default();
+    for _ in 0..iters.max(1) {
+        let s = timed_query(model, &input, k, &mut rng)?;
+        lat.push(s.total());
+        tot.add(&s);
+    }
+    Ok(QueryTiming {
+        k,
+        horizon: cfg.action_head.horizon,
+        batch,
+        median_ms: quantile(&mut lat, 0.5),
+        p90_ms: quantile(&mut lat, 0.9),
+        share: tot.percent(),
+    })
+}
+
+/// Every query setting of `spec`, each row handed to `row` as soon as it is measured. The
+/// policy is the checkpoint's (its own chunk length), or the preset's at each horizon.
+pub fn query_latencies(spec: &BenchSpec, mut row: impl FnMut(&QueryTiming)) -> anyhow::Result<()> {
+    let dev = &spec.device;
+    let horizons = match spec.checkpoint {
+        Some(_) => &[0][..],
+        None => &spec.horizons[..],
+    };
+    for &h in horizons {
+        let policy = match &spec.checkpoint {
+            Some(dir) => Policy::from_checkpoint(dir, dev)?,
+            None => {
+                let mut cfg = PearlConfig::preset(&spec.preset)?;
+                cfg.action_head.horizon = h;
+                Policy::random_init(cfg, 0, dev)?
+            }
+        };
+        for &k in &spec.ks {
+            for &b in &spec.batches {
+                row(&query_timing(&policy, k, b, spec.iters, dev)?);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Median and p90 wall time (ms) of SFT-style training steps: forward with the differentiable
+/// ops, `25 * action MSE`, backward through the frozen world model, global-norm clipping and the
+/// fused AdamW update of every SFT-trainable tensor (the teacher condition and the DCT /
+/// alignment terms are left out, as in `benches/torch_policy/torch_policy.py --train`).
+fn train_step_times(
+    cfg: &PearlConfig,
+    k: usize,
+    b: usize,
+    iters: usize,
+    dev: &Device,
+) -> anyhow::Result<(f64, f64)> {
+    let store = ParamStore::new(0, trainable_sft);
+    let policy = PearlPolicy::new(cfg, store.vb(DType::F32, dev))?;
+    let vars = store.vars();
+    let var_list = vars_of(&vars);
+    let mut opt = AdamW::new(vars, AdamWConfig::paper_sft())?;
+    let mut rng = Rng::new(1);
+    let input = synthetic_input(cfg, b, PROMPT_TOKENS, &mut rng, dev)?;
+    let (h, ad) = (cfg.action_head.horizon, cfg.action_head.action_dim);
+    let target = rng.randn((b, h, ad), DType::F32, dev)?;
+    let opts = ForwardOptions {
+        k,
+        train: true,
+        plan_noise: true,
+    };
+    let mut lat = vec![];
+    for i in 0..iters + 1 {
+        let t = Instant::now();
+        let out = policy.forward(&input, opts, &mut rng)?;
+        let loss = (crate::losses::action_mse(&out.actions, &target)? * 25.0)?;
+        let mut grads = loss.backward()?;
+        clip_grad_norm(&mut grads, &var_list, 1.0)?;
+        opt.step(&grads)?;
+        if i > 0 {
+            lat.push(ms(t)); // the first step allocates the optimizer state
+        }
+    }
+    Ok((quantile(&mut lat, 0.5), quantile(&mut lat, 0.9)))
+}
+
+/// Every training-step setting of `spec` (freshly initialised `preset` weights), each row
+/// handed to `row` as soon as it is measured.
+pub fn train_step_latencies(
+    spec: &BenchSpec,
+    mut row: impl FnMut(&TrainStepTiming),
+) -> anyhow::Result<()> {
+    for &h in &spec.horizons {
+        let mut cfg = PearlConfig::preset(&spec.preset)?;
+        cfg.action_head.horizon = h;
+        for &k in &spec.ks {
+            for &b in &spec.batches {
+                let (median_ms, p90_ms) =
+                    train_step_times(&cfg, k, b, spec.iters.max(1), &spec.device)?;
+                row(&TrainStepTiming {
+                    k,
+                    horizon: h,
+                    batch: b,
+                    median_ms,
+                    p90_ms,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quantiles_and_shares() {
+        let mut v = vec![5.0, 1.0, 3.0, 2.0, 4.0];
+        assert_eq!(quantile(&mut v, 0.5), 3.0);
+        assert_eq!(quantile(&mut v, 0.9), 5.0);
+        let s = StageTimes {
+            backbone: 1.0,
+            world_model: 2.0,
+            refine: 1.0,
+            head: 0.0,
+        };
+        assert_eq!(s.percent().world_model, 50.0);
+        let q = QueryTiming {
+            k: 1,
+            horizon: 8,
+            batch: 1,
+            median_ms: 4.0,
+            p90_ms: 5.0,
+            share: s,
+        };
+        assert_eq!(q.throughput_hz(), 2000.0);
+    }
+}
