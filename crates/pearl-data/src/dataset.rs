@@ -188,6 +188,25 @@ fn read_episodes(root: &Path, info: &Info) -> Result<Vec<EpisodeMeta>> {
     Ok(eps)
 }
 
+/// Refuse an image of `w` x `h` pixels for feature `key` whose `info.json` shape says otherwise.
+fn check_image_size(
+    feat: &FeatureInfo,
+    key: &str,
+    w: u32,
+    h: u32,
+    file: &str,
+    row: usize,
+) -> Result<()> {
+    let (fh, fw, _) = feat.hwc()?;
+    if (h as usize, w as usize) != (fh, fw) {
+        bail!(
+            "{file}: `{key}` frame {row} is {w}x{h} (width x height) but meta/info.json declares {fw}x{fh} (shape {:?})",
+            feat.shape
+        );
+    }
+    Ok(())
+}
+
 impl LeRobotDataset {
     /// Open a dataset directory (reads metadata and all data parquet files).
     pub fn open(root: impl AsRef<Path>) -> Result<Self> {
@@ -308,6 +327,27 @@ impl LeRobotDataset {
                 }
             }
         }
+        // Stored images must have the size `info.json` declares: check the first frame of each
+        // image feature here (its header only; an undecodable frame is reported when read),
+        // every frame when it is decoded.
+        for (key, col) in &images {
+            let feat = &info.features[key];
+            let Some(Some(bytes)) = col.first() else {
+                continue;
+            };
+            let dims = image::ImageReader::new(std::io::Cursor::new(bytes))
+                .with_guessed_format()
+                .ok()
+                .and_then(|r| r.into_dimensions().ok());
+            if let Some((w, h)) = dims {
+                let file = row_file
+                    .first()
+                    .and_then(|&f| data_files.get(f as usize))
+                    .map(|p| p.display().to_string())
+                    .unwrap_or_default();
+                check_image_size(feat, key, w, h, &file, 0)?;
+            }
+        }
         Ok(Self {
             root,
             info,
@@ -425,6 +465,7 @@ impl LeRobotDataset {
                 let img = image::load_from_memory(bytes).with_context(|| {
                     format!("{}: `{key}` frame {row} is not a valid image", file())
                 })?;
+                check_image_size(feat, key, img.width(), img.height(), &file(), row)?;
                 Ok(img.to_rgb8())
             }
             "video" => {

@@ -128,3 +128,23 @@ fn corrupt_png_bytes_name_the_file_and_frame() {
     // The other camera still decodes.
     assert!(ds.image("observation.images.wrist_image", 2).is_ok());
 }
+
+#[test]
+fn image_size_other_than_info_json_is_refused_on_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = dir.path().join("ds");
+    common::write_synthetic(&root, &[3, 2], 32, false, 4, 1000, 5);
+    let info = root.join("meta/info.json");
+    let mut v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&info).unwrap()).unwrap();
+    v["features"]["observation.images.image"]["shape"] = serde_json::json!([64, 64, 3]);
+    std::fs::write(&info, serde_json::to_string_pretty(&v).unwrap()).unwrap();
+    let e = open_err(&root);
+    assert!(
+        e.contains("observation.images.image")
+            && e.contains("32x32")
+            && e.contains("64x64")
+            && e.contains("info.json"),
+        "{e}"
+    );
+}

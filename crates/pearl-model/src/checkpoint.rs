@@ -13,13 +13,23 @@
 //! `pearl-checkpoint-v2`); checkpoints written before (`pearl-checkpoint-v1`) hold absolute
 //! paths to the world-model run, which still load while that file exists. Loading refuses a
 //! config that does not match, names a missing frozen file and any missing tensor.
+//!
+//! Integrity: the manifest records the SHA-256 of every file it covers (`hashes`, paths
+//! relative to the checkpoint directory: `model.safetensors`, the embedded world model, and
+//! `optimizer.safetensors` where a trainer wrote one); loading verifies each recorded file that
+//! is present and refuses a mismatch by name (manifests without `hashes` load unchecked). Every
+//! loaded tensor must be finite. A relative world-model path may not leave the checkpoint
+//! directory (`..`); an absolute one is accepted only in a `pearl-checkpoint-v1` manifest.
 
-use std::path::{Path, PathBuf};
+use std::path::{Component, Path, PathBuf};
 
-use std::collections::HashMap;
+use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{DType, Device, Tensor};
-use pearl_nn::io::{save_tensors_atomic, write_bytes_atomic};
+use pearl_nn::io::{
+    check_finite, load_tensors, require_regular_file, save_tensors_atomic, sha256_file,
+    verify_hash, write_bytes_atomic,
+};
 use pearl_nn::store::ParamStore;
 use serde::{Deserialize, Serialize};
 
@@ -37,6 +47,8 @@ pub const FROZEN_WORLD_MODEL_DIR: &str = "world_model";
 pub const FROZEN_WORLD_MODEL_FILE: &str = "world_model.safetensors";
 /// The manifest format this crate writes.
 pub const MANIFEST_FORMAT: &str = "pearl-checkpoint-v2";
+/// The older manifest format, whose world-model path may be absolute.
+pub const MANIFEST_FORMAT_V1: &str = "pearl-checkpoint-v1";
 
 /// Where the frozen weights come from.
 #[derive(Clone, Debug, Default, PartialEq, Serialize, Deserialize)]
@@ -57,6 +69,10 @@ pub struct Manifest {
     pub format: String,
     pub step: usize,
     pub frozen: FrozenSources,
+    /// SHA-256 (hex) of the files of the checkpoint, by path relative to its directory.
+    /// Empty in manifests written before hashes were recorded (then nothing is verified).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub hashes: BTreeMap<String, String>,
 }
 
 impl Manifest {
@@ -65,6 +81,7 @@ impl Manifest {
             format: MANIFEST_FORMAT.into(),
             step,
             frozen,
+            hashes: BTreeMap::new(),
         }
     }
 }
@@ -117,10 +134,59 @@ pub fn save_weights(
     manifest.frozen = embed_frozen(dir, &manifest.frozen)?;
     save_tensors_atomic(&dir.join(WEIGHTS_FILE), weights)?;
     write_bytes_atomic(&dir.join(CONFIG_FILE), cfg.to_json()?.as_bytes())?;
+    manifest.hashes = BTreeMap::new();
+    manifest
+        .hashes
+        .insert(WEIGHTS_FILE.into(), sha256_file(&dir.join(WEIGHTS_FILE))?);
+    if let Some(wm) = &manifest.frozen.world_model {
+        if wm.is_relative() {
+            manifest
+                .hashes
+                .insert(rel_key(wm), sha256_file(&dir.join(wm))?);
+        }
+    }
+    write_manifest(dir, &manifest)
+}
+
+fn rel_key(p: &Path) -> String {
+    p.components()
+        .map(|c| c.as_os_str().to_string_lossy().into_owned())
+        .collect::<Vec<_>>()
+        .join("/")
+}
+
+fn write_manifest(dir: &Path, manifest: &Manifest) -> anyhow::Result<()> {
     write_bytes_atomic(
         &dir.join(MANIFEST_FILE),
-        serde_json::to_string_pretty(&manifest)?.as_bytes(),
-    )?;
+        serde_json::to_string_pretty(manifest)?.as_bytes(),
+    )
+}
+
+/// Record (or refresh) the SHA-256 of `rel` (a file inside checkpoint `dir`) in its manifest,
+/// e.g. the trainer's `optimizer.safetensors`, or a file rewritten on purpose.
+pub fn record_hash(dir: &Path, rel: &str) -> anyhow::Result<()> {
+    let mut m = read_manifest(dir)?;
+    m.hashes
+        .insert(rel.into(), sha256_file(&dir.join(Path::new(rel)))?);
+    write_manifest(dir, &m)
+}
+
+/// Verify every file whose hash the manifest of `dir` records and that is present (a missing
+/// one is reported where it is needed); the error names the file.
+pub fn verify_hashes(dir: &Path, manifest: &Manifest) -> anyhow::Result<()> {
+    for (rel, h) in &manifest.hashes {
+        let rp = Path::new(rel);
+        if rp.is_absolute() || rp.components().any(|c| c == Component::ParentDir) {
+            anyhow::bail!(
+                "checkpoint {}: {MANIFEST_FILE} records a hash for `{rel}`, outside the checkpoint directory",
+                dir.display()
+            );
+        }
+        let p = dir.join(rp);
+        if p.exists() {
+            verify_hash(&p, h)?;
+        }
+    }
     Ok(())
 }
 
@@ -182,7 +248,7 @@ fn resolve_frozen(dir: &Path, path: &Path, what: &str) -> anyhow::Result<PathBuf
     } else {
         dir.join(path)
     };
-    if !p.is_file() {
+    if !p.exists() {
         anyhow::bail!(
             "checkpoint {}: the frozen {what} weights {} named in {MANIFEST_FILE} are missing{}",
             dir.display(),
@@ -194,7 +260,38 @@ fn resolve_frozen(dir: &Path, path: &Path, what: &str) -> anyhow::Result<PathBuf
             }
         );
     }
+    require_regular_file(&p)?;
     Ok(p)
+}
+
+/// Refuse a world-model path that leaves checkpoint `dir`: a relative path with `..`, or an
+/// absolute one outside a `pearl-checkpoint-v1` manifest.
+fn confine_world_model(dir: &Path, format: &str, path: &Path) -> anyhow::Result<()> {
+    if path.is_absolute() {
+        if format != MANIFEST_FORMAT_V1 {
+            anyhow::bail!(
+                "checkpoint {}: {MANIFEST_FILE} ({format}) names the world model by the absolute path {}; only {MANIFEST_FORMAT_V1} manifests may",
+                dir.display(),
+                path.display()
+            );
+        }
+    } else if path.components().any(|c| c == Component::ParentDir) {
+        anyhow::bail!(
+            "checkpoint {}: the world-model path {} in {MANIFEST_FILE} leaves the checkpoint directory",
+            dir.display(),
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// Load a safetensors file of a checkpoint into `store`, refusing NaN or infinite values.
+fn load_checked(store: &ParamStore, path: &Path, dev: &Device) -> anyhow::Result<()> {
+    require_regular_file(path)?;
+    let t = load_tensors(path, dev)?;
+    check_finite(path, &t)?;
+    store.load_tensors(t);
+    Ok(())
 }
 
 pub fn read_config(dir: &Path) -> anyhow::Result<PearlConfig> {
@@ -294,6 +391,10 @@ pub fn load(
         check_config(&cfg, e, dir)?;
     }
     let mut manifest = read_manifest(dir)?;
+    if let Some(wm) = &manifest.frozen.world_model {
+        confine_world_model(dir, &manifest.format, wm)?;
+    }
+    verify_hashes(dir, &manifest)?;
     manifest.frozen.backbone = manifest
         .frozen
         .backbone
@@ -308,13 +409,13 @@ pub fn load(
         .transpose()?;
     let store = ParamStore::new(manifest.frozen.init_seed, trainable);
     for f in &manifest.frozen.backbone {
-        store.load_safetensors(f, "", dev)?;
+        load_checked(&store, f, dev)?;
     }
     if let Some(f) = &manifest.frozen.world_model {
-        store.load_safetensors(f, "", dev)?;
+        load_checked(&store, f, dev)?;
     }
     let weights = dir.join(WEIGHTS_FILE);
-    store.load_safetensors(&weights, "", dev)?;
+    load_checked(&store, &weights, dev)?;
     let policy = PearlPolicy::new(&cfg, store.vb(dtype, dev))?;
     let src = weights.display().to_string();
     store.require_loaded(crate::params::sft_rule(&cfg), &src)?;

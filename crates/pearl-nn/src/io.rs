@@ -102,6 +102,87 @@ pub fn read_json<T: DeserializeOwned>(path: &Path) -> Result<T> {
     serde_json::from_slice(&bytes).with_context(|| format!("invalid JSON in `{}`", path.display()))
 }
 
+/// SHA-256 of the file at `path`, lower-case hex; refuses anything but a regular file.
+pub fn sha256_file(path: &Path) -> Result<String> {
+    use sha2::{Digest, Sha256};
+    use std::io::Read;
+    require_regular_file(path)?;
+    let mut f =
+        fs::File::open(path).with_context(|| format!("cannot read `{}`", path.display()))?;
+    let mut h = Sha256::new();
+    let mut buf = vec![0u8; 1 << 20];
+    loop {
+        let n = f
+            .read(&mut buf)
+            .with_context(|| format!("cannot read `{}`", path.display()))?;
+        if n == 0 {
+            break;
+        }
+        h.update(&buf[..n]);
+    }
+    Ok(h.finalize().iter().map(|b| format!("{b:02x}")).collect())
+}
+
+/// Refuse `path` unless it is a regular file (following links): no device, FIFO or directory.
+pub fn require_regular_file(path: &Path) -> Result<()> {
+    let m = fs::metadata(path).with_context(|| format!("cannot read `{}`", path.display()))?;
+    if !m.is_file() {
+        anyhow::bail!("`{}` is not a regular file", path.display());
+    }
+    Ok(())
+}
+
+/// Check that the file at `path` has the SHA-256 `expected` (as [`sha256_file`] writes it).
+pub fn verify_hash(path: &Path, expected: &str) -> Result<()> {
+    let found = sha256_file(path)?;
+    if !found.eq_ignore_ascii_case(expected) {
+        anyhow::bail!(
+            "checkpoint file `{}` does not match its recorded hash: corrupted or modified \
+             (sha256 {found}, recorded {expected})",
+            path.display()
+        );
+    }
+    Ok(())
+}
+
+/// Refuse any NaN or infinity in the floating-point tensors of `tensors` (read from `path`);
+/// the error names the tensor and the file.
+pub fn check_finite(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<()> {
+    let mut names: Vec<&String> = tensors.keys().collect();
+    names.sort();
+    for name in names {
+        let t = &tensors[name];
+        if !t.dtype().is_float() || t.elem_count() == 0 {
+            continue;
+        }
+        // `t - t` is 0 where `t` is finite and NaN where it is NaN or infinite.
+        let s = t
+            .to_dtype(candle_core::DType::F32)
+            .and_then(|f| f.sub(&f))
+            .and_then(|d| d.sum_all())
+            .and_then(|d| d.to_scalar::<f32>())
+            .with_context(|| format!("cannot check tensor `{name}` of `{}`", path.display()))?;
+        if !s.is_finite() {
+            anyhow::bail!(
+                "tensor `{name}` in `{}` holds NaN or infinite values",
+                path.display()
+            );
+        }
+    }
+    Ok(())
+}
+
+/// Make the entries of directory `dir` durable (best effort where a directory cannot be opened).
+pub fn sync_dir(dir: &Path) -> Result<()> {
+    #[cfg(unix)]
+    fs::File::open(dir)
+        .and_then(|d| d.sync_all())
+        .with_context(|| format!("cannot sync directory `{}`", dir.display()))?;
+    #[cfg(not(unix))]
+    let _ = dir;
+    Ok(())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -137,6 +218,47 @@ mod tests {
             .map(|e| e.map(|e| e.file_name().to_string_lossy().into_owned()))
             .collect::<std::io::Result<_>>()?;
         assert_eq!(names.len(), 2, "temporary files left behind: {names:?}");
+        Ok(())
+    }
+
+    #[test]
+    fn sha256_matches_the_test_vector_and_refuses_devices() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        let p = dir.path().join("abc");
+        fs::write(&p, b"abc")?;
+        let h = sha256_file(&p)?;
+        assert_eq!(
+            h,
+            "ba7816bf8f01cfea414140de5dae2223b00361a396177a9cb410ff61f20015ad"
+        );
+        verify_hash(&p, &h)?;
+        fs::write(&p, b"abd")?;
+        let e = verify_hash(&p, &h).unwrap_err().to_string();
+        assert!(e.contains("does not match its recorded hash"), "{e}");
+        #[cfg(unix)]
+        {
+            let e = sha256_file(Path::new("/dev/zero")).unwrap_err().to_string();
+            assert!(e.contains("not a regular file"), "{e}");
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn non_finite_tensors_are_named() -> Result<()> {
+        let mut m = HashMap::new();
+        m.insert(
+            "ok".to_string(),
+            Tensor::from_slice(&[1f32, 2.0], 2, &Device::Cpu)?,
+        );
+        check_finite(Path::new("f.safetensors"), &m)?;
+        m.insert(
+            "bad".to_string(),
+            Tensor::from_slice(&[1f32, f32::INFINITY], 2, &Device::Cpu)?,
+        );
+        let e = check_finite(Path::new("f.safetensors"), &m)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("`bad`") && e.contains("f.safetensors"), "{e}");
         Ok(())
     }
 

@@ -285,6 +285,18 @@ fn check_output(out: &[Vec<Vec<f32>>], n: usize, meta: &ServerMetadata) -> Resul
                 meta.action_horizon, meta.action_dim
             ));
         }
+        if let Some((t, d)) = chunk
+            .iter()
+            .enumerate()
+            .find_map(|(t, a)| a.iter().position(|v| !v.is_finite()).map(|d| (t, d)))
+        {
+            let msg = format!(
+                "infer_batch chunk {i} has a non-finite action ({} at step {t}, dim {d})",
+                chunk[t][d]
+            );
+            tracing::warn!("{msg}");
+            return Err(msg);
+        }
     }
     Ok(())
 }

@@ -59,6 +59,9 @@ pub enum ServeError {
     /// A websocket protocol or transport failure (close 1011; never an HTTP answer).
     #[error("websocket error: {0}")]
     Websocket(String),
+    /// `POST /act` without a JSON content type (HTTP 415).
+    #[error("unsupported media type: {0}")]
+    UnsupportedMediaType(String),
     /// The batcher queue is full (HTTP 503).
     #[error("server busy: {0}")]
     Busy(String),
@@ -75,6 +78,7 @@ impl ServeError {
         match self {
             ServeError::Msgpack(_) | ServeError::Bad(_) => 400,
             ServeError::TooLarge(_) => 413,
+            ServeError::UnsupportedMediaType(_) => 415,
             ServeError::Busy(_) | ServeError::ShuttingDown => 503,
             ServeError::Websocket(_) | ServeError::Policy(_) => 500,
         }
@@ -92,7 +96,10 @@ impl ServeError {
     pub fn is_bad_request(&self) -> bool {
         matches!(
             self,
-            ServeError::Msgpack(_) | ServeError::Bad(_) | ServeError::TooLarge(_)
+            ServeError::Msgpack(_)
+                | ServeError::Bad(_)
+                | ServeError::TooLarge(_)
+                | ServeError::UnsupportedMediaType(_)
         )
     }
 }
@@ -107,6 +114,12 @@ mod tests {
             (ServeError::from(MsgpackError::TooDeep(32)), 400, 1011, true),
             (BadRequest::new("x".into()).into(), 400, 1011, true),
             (ServeError::TooLarge("x".into()), 413, 1009, true),
+            (
+                ServeError::UnsupportedMediaType("x".into()),
+                415,
+                1011,
+                true,
+            ),
             (ServeError::Websocket("x".into()), 500, 1011, false),
             (ServeError::Busy("x".into()), 503, 1011, false),
             (ServeError::Policy("x".into()), 500, 1011, false),

@@ -24,15 +24,22 @@ pub use error::{BadRequest, MsgpackError, ServeError};
 pub use server::{bind, serve, serve_blocking, serve_with_shutdown, spawn, ServerHandle};
 pub use types::{ImageU8, Observation, PolicyInput, PolicyRunner, ServerMetadata};
 
+/// Connections beyond `max_connections` that still get `/healthz` answered.
+pub const HEALTHZ_SLOTS: usize = 4;
+
 /// Server limits and batching knobs.
 #[derive(Clone, Debug, PartialEq)]
 pub struct ServerConfig {
     /// Largest websocket message / HTTP body accepted (bytes). Larger ones are refused
     /// (websocket: error text frame + close 1009; HTTP: 413).
     pub max_request_bytes: usize,
-    /// A websocket with no message for this long is closed; an HTTP request whose headers or
-    /// body take longer to arrive is dropped.
+    /// A websocket with no message for this long is closed; an HTTP request body that takes
+    /// longer to arrive is refused.
     pub idle_timeout: Duration,
+    /// A connection must deliver a complete request head within this long of opening, and
+    /// again within this long of each answer (so it is also the idle keep-alive timeout).
+    /// Capped at `idle_timeout`.
+    pub header_read_timeout: Duration,
     /// How long the batcher waits for more requests after the first one of a batch.
     pub batch_wait: Duration,
     /// Most requests in one `infer_batch` call.
@@ -41,8 +48,12 @@ pub struct ServerConfig {
     pub max_queue: usize,
     /// Largest accepted image side before the server resizes to `image_size`.
     pub max_image_side: usize,
-    /// Concurrent TCP connections; more are closed on accept.
+    /// Concurrent connections, websockets included. Beyond it a few extra connections
+    /// ([`HEALTHZ_SLOTS`]) are served `/healthz` only (everything else 503); more are closed on
+    /// accept.
     pub max_connections: usize,
+    /// Concurrent connections from one peer IP address; more are closed on accept.
+    pub max_connections_per_peer: usize,
     /// HTTP `session_id` histories kept (least recently used ones are forgotten).
     pub max_sessions: usize,
     /// openpi behaviour: after an error text frame, close the websocket with 1011. With
@@ -50,6 +61,14 @@ pub struct ServerConfig {
     pub ws_close_on_error: bool,
     /// How long shutdown waits for open connections to finish.
     pub shutdown_grace: Duration,
+    /// When set, every endpoint but `/healthz` requires this token: `Authorization: Bearer
+    /// TOKEN`, `Authorization: Api-Key TOKEN` (openpi-client's `api_key`) or `?token=TOKEN`.
+    /// Otherwise 401.
+    pub auth_token: Option<String>,
+    /// Origins allowed to send requests (exact `Origin` header values). A request carrying an
+    /// `Origin` header not in this list gets 403; requests without one (non-browser clients)
+    /// are not affected.
+    pub allow_origins: Vec<String>,
 }
 
 impl Default for ServerConfig {
@@ -57,14 +76,18 @@ impl Default for ServerConfig {
         Self {
             max_request_bytes: 8 << 20,
             idle_timeout: Duration::from_secs(120),
+            header_read_timeout: Duration::from_secs(5),
             batch_wait: Duration::from_millis(2),
             max_batch: 8,
             max_queue: 256,
             max_image_side: 1024,
             max_connections: 256,
+            max_connections_per_peer: 64,
             max_sessions: 1024,
             ws_close_on_error: true,
             shutdown_grace: Duration::from_secs(5),
+            auth_token: None,
+            allow_origins: Vec::new(),
         }
     }
 }
@@ -85,7 +108,19 @@ impl ServerConfig {
         anyhow::ensure!(self.max_queue >= 1, "max_queue must be >= 1");
         anyhow::ensure!(self.max_image_side >= 1, "max_image_side must be >= 1");
         anyhow::ensure!(self.max_connections >= 1, "max_connections must be >= 1");
+        anyhow::ensure!(
+            self.max_connections_per_peer >= 1,
+            "max_connections_per_peer must be >= 1"
+        );
+        anyhow::ensure!(
+            !self.header_read_timeout.is_zero(),
+            "header_read_timeout must be > 0"
+        );
         anyhow::ensure!(self.max_sessions >= 1, "max_sessions must be >= 1");
+        anyhow::ensure!(
+            self.auth_token.as_ref().is_none_or(|t| !t.is_empty()),
+            "auth_token must not be empty"
+        );
         Ok(())
     }
 }

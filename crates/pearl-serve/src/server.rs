@@ -2,7 +2,7 @@
 
 use std::collections::HashMap;
 use std::future::Future;
-use std::net::SocketAddr;
+use std::net::{IpAddr, SocketAddr};
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
@@ -19,7 +19,7 @@ use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::service::TowerToHyperService;
 use serde::Serialize;
 use tokio::net::TcpListener;
-use tokio::sync::{mpsc, oneshot, watch, Semaphore};
+use tokio::sync::{mpsc, oneshot, watch, OwnedSemaphorePermit, Semaphore};
 use tracing::Instrument as _;
 
 use crate::batcher::{Batcher, JobOutput, Stats};
@@ -28,7 +28,7 @@ use crate::msgpack::{self, DecodeLimits, Value};
 use crate::obs::{self, History, ParseLimits};
 use crate::types::{PolicyRunner, ServerMetadata};
 use crate::wire::{self, Field};
-use crate::ServerConfig;
+use crate::{ServerConfig, HEALTHZ_SLOTS};
 
 struct Sessions {
     map: HashMap<String, (History, u64)>,
@@ -314,16 +314,24 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) -> &'static str {
 
 async fn ws_route(
     State(st): State<Arc<AppState>>,
+    slot: Option<axum::Extension<Arc<ConnSlot>>>,
     ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Response {
     match ws {
         Ok(ws) => {
             let max = st.cfg.max_request_bytes;
-            // The session task runs in the connection's span (peer address).
+            // The session task runs in the connection's span (peer address), and holds the
+            // connection's slot in the limits until it ends.
             let span = tracing::Span::current();
             ws.max_message_size(max)
                 .max_frame_size(max)
-                .on_upgrade(move |socket| ws_session(socket, st).instrument(span))
+                .on_upgrade(move |socket| {
+                    async move {
+                        let _slot = slot;
+                        ws_session(socket, st).await
+                    }
+                    .instrument(span)
+                })
         }
         Err(_) => json_error(
             StatusCode::BAD_REQUEST,
@@ -429,7 +437,15 @@ impl Drop for Inflight<'_> {
 }
 
 async fn act(st: &AppState, req: Request<Body>) -> Result<Response, ServeError> {
+    let json_ct = json_content_type(req.headers());
+    // The body is read (bounded) first so that an oversized one is a 413 either way.
     let body = read_body(st, req).await?;
+    if !json_ct {
+        return Err(ServeError::UnsupportedMediaType(
+            "POST /act needs Content-Type: application/json".into(),
+        ));
+    }
+    json_budget(&body)?;
     let mut json: serde_json::Value = serde_json::from_slice(&body)
         .map_err(|e| BadRequest::new(format!("body is not valid JSON: {e}")))?;
     // OFT's "double-encoded" form: {"encoded": "<json_numpy string>"}, answered the same way.
@@ -437,6 +453,7 @@ async fn act(st: &AppState, req: Request<Body>) -> Result<Response, ServeError> 
         serde_json::Value::Object(o) if o.len() == 1 && o.contains_key("encoded") => {
             match &o["encoded"] {
                 serde_json::Value::String(s) => {
+                    json_budget(s.as_bytes())?;
                     let inner = serde_json::from_str(s).map_err(|e| {
                         BadRequest::new(format!("`encoded` is not valid JSON: {e}"))
                     })?;
@@ -477,7 +494,6 @@ fn router(st: Arc<AppState>) -> Router {
     Router::new()
         .route("/", get(ws_route))
         .route("/act", post(act_route))
-        .route("/healthz", get(|| async { "OK\n" }))
         .route(
             "/stats",
             get(|State(st): State<Arc<AppState>>| async move { axum::Json(st.stats.snapshot()) }),
@@ -486,8 +502,124 @@ fn router(st: Arc<AppState>) -> Router {
             "/metadata",
             get(|State(st): State<Arc<AppState>>| async move { axum::Json(st.meta.clone()) }),
         )
+        // Everything above needs the token (when one is set) and an allowed `Origin` (when
+        // the request carries one); `/healthz` below stays open.
+        .route_layer(axum::middleware::from_fn_with_state(st.clone(), guard))
+        .route("/healthz", get(|| async { "OK\n" }))
         .fallback(|| async { json_error(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(st)
+}
+
+/// Compares without an early exit on the first differing byte.
+fn same_secret(a: &[u8], b: &[u8]) -> bool {
+    a.len() == b.len() && a.iter().zip(b).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// The token a request presents: `Authorization: Bearer T` / `Api-Key T`, or `?token=T`.
+fn presented_token<B>(req: &Request<B>) -> Option<String> {
+    if let Some(v) = req
+        .headers()
+        .get(header::AUTHORIZATION)
+        .and_then(|v| v.to_str().ok())
+    {
+        let v = v.trim();
+        if let Some((scheme, tok)) = v.split_once(' ') {
+            if scheme.eq_ignore_ascii_case("bearer") || scheme.eq_ignore_ascii_case("api-key") {
+                return Some(tok.trim().to_string());
+            }
+        }
+    }
+    req.uri().query().and_then(|q| {
+        q.split('&')
+            .find_map(|kv| kv.strip_prefix("token="))
+            .map(str::to_string)
+    })
+}
+
+/// Access control in front of every endpoint but `/healthz`: the `Origin` allow-list, then
+/// the token.
+async fn guard(
+    State(st): State<Arc<AppState>>,
+    req: Request<Body>,
+    next: axum::middleware::Next,
+) -> Response {
+    if let Some(origin) = req.headers().get(header::ORIGIN) {
+        let ok = origin
+            .to_str()
+            .is_ok_and(|o| st.cfg.allow_origins.iter().any(|a| a == o));
+        if !ok {
+            tracing::warn!(?origin, path = %req.uri().path(), "refused a request from a disallowed origin");
+            return json_error(StatusCode::FORBIDDEN, "origin not allowed");
+        }
+    }
+    if let Some(want) = &st.cfg.auth_token {
+        let ok = presented_token(&req).is_some_and(|t| same_secret(t.as_bytes(), want.as_bytes()));
+        if !ok {
+            tracing::warn!(path = %req.uri().path(), "refused a request without a valid token");
+            return (
+                StatusCode::UNAUTHORIZED,
+                [
+                    (header::CONTENT_TYPE, "application/json"),
+                    (header::WWW_AUTHENTICATE, "Bearer"),
+                ],
+                serde_json::json!({ "error": "missing or wrong auth token" }).to_string(),
+            )
+                .into_response();
+        }
+    }
+    next.run(req).await
+}
+
+/// Depth and value limits of `POST /act` bodies (the msgpack path's [`DecodeLimits`]).
+const JSON_MAX_DEPTH: usize = 32;
+const JSON_MAX_VALUES: usize = 262_144;
+
+/// Refuses JSON nested deeper than [`JSON_MAX_DEPTH`] or with more than
+/// [`JSON_MAX_VALUES`] values (containers + separators, an upper bound) before any of it is
+/// parsed. Syntax is left to the parser.
+fn json_budget(b: &[u8]) -> Result<(), BadRequest> {
+    let (mut depth, mut values, mut in_str, mut esc) = (0usize, 1usize, false, false);
+    for &c in b {
+        if in_str {
+            match (esc, c) {
+                (true, _) => esc = false,
+                (false, b'\\') => esc = true,
+                (false, b'"') => in_str = false,
+                _ => {}
+            }
+            continue;
+        }
+        match c {
+            b'"' => in_str = true,
+            b'[' | b'{' => {
+                depth += 1;
+                values += 1;
+                if depth > JSON_MAX_DEPTH {
+                    return Err(BadRequest::new(format!(
+                        "JSON nesting deeper than {JSON_MAX_DEPTH}"
+                    )));
+                }
+            }
+            b']' | b'}' => depth = depth.saturating_sub(1),
+            b',' => values += 1,
+            _ => {}
+        }
+        if values > JSON_MAX_VALUES {
+            return Err(BadRequest::new(format!(
+                "JSON body has more than {JSON_MAX_VALUES} values"
+            )));
+        }
+    }
+    Ok(())
+}
+
+/// `POST /act` needs `Content-Type: application/json` (parameters such as a charset allowed).
+fn json_content_type(headers: &axum::http::HeaderMap) -> bool {
+    headers
+        .get(header::CONTENT_TYPE)
+        .and_then(|v| v.to_str().ok())
+        .and_then(|v| v.split(';').next())
+        .is_some_and(|m| m.trim().eq_ignore_ascii_case("application/json"))
 }
 
 /// A listener on `host:port` (port 0: any free port); the error names the address.
@@ -563,7 +695,23 @@ where
     let app = router(st.clone());
     drop(st);
     let permits = Arc::new(Semaphore::new(cfg.max_connections));
+    let healthz_permits = Arc::new(Semaphore::new(HEALTHZ_SLOTS));
+    let peers: Peers = Arc::new(Mutex::new(HashMap::new()));
+    let healthz_only = Router::new()
+        .route("/healthz", get(|| async { "OK\n" }))
+        .fallback(|| async {
+            json_error(
+                StatusCode::SERVICE_UNAVAILABLE,
+                "connection limit reached, try again later",
+            )
+        });
     tracing::info!(addr = ?listener.local_addr().ok(), "pearl-serve listening");
+    if cfg.auth_token.is_none() && listener.local_addr().is_ok_and(|a| !a.ip().is_loopback()) {
+        tracing::warn!(
+            "listening on a non-loopback address without an auth token: anyone who can reach \
+             it can drive the robot policy (set --auth-token or PEARL_AUTH_TOKEN)"
+        );
+    }
     tokio::pin!(shutdown);
     loop {
         let (stream, peer) = tokio::select! {
@@ -578,29 +726,32 @@ where
                 }
             },
         };
-        let Ok(permit) = permits.clone().try_acquire_owned() else {
-            tracing::warn!(
-                %peer,
-                "connection limit {} reached, dropping a connection",
-                cfg.max_connections
-            );
+        let Some((slot, full)) = take_slot(&cfg, &permits, &healthz_permits, &peers, peer) else {
             continue;
         };
+        let slot = Arc::new(slot);
         stats.http_connections.fetch_add(1, Ordering::Relaxed);
         let _ = stream.set_nodelay(true);
-        let svc = TowerToHyperService::new(app.clone());
+        // The slot travels with each request so that a websocket keeps it until it ends.
+        let svc = if full {
+            TowerToHyperService::new(healthz_only.clone())
+        } else {
+            TowerToHyperService::new(app.clone().layer(axum::Extension(slot.clone())))
+        };
         let mut sd = sd_rx.clone();
-        let idle = cfg.idle_timeout;
+        let head_timeout = cfg.header_read_timeout.min(cfg.idle_timeout);
         let grace = cfg.shutdown_grace;
         let span = tracing::debug_span!("conn", %peer);
         tokio::spawn(
             async move {
-                let _permit = permit;
+                let _slot = slot;
                 tracing::debug!("connection opened");
                 let mut b = hyper::server::conn::http1::Builder::new();
+                // hyper starts this timer when the connection opens and again after each
+                // answer: it bounds the first request and idle keep-alive alike.
                 b.timer(TokioTimer::new())
-                    .header_read_timeout(idle)
-                    .keep_alive(true);
+                    .header_read_timeout(head_timeout)
+                    .keep_alive(!full);
                 let conn = b
                     .serve_connection(TokioIo::new(stream), svc)
                     .with_upgrades();
@@ -624,6 +775,81 @@ where
     drop(app);
     let _ = tokio::time::timeout(cfg.shutdown_grace, alive_rx.recv()).await;
     Ok(())
+}
+
+type Peers = Arc<Mutex<HashMap<IpAddr, usize>>>;
+
+/// One accepted connection's place in the limits: freed when the connection, and the
+/// websocket it became if any, ends.
+struct ConnSlot {
+    _permit: OwnedSemaphorePermit,
+    peers: Peers,
+    ip: IpAddr,
+}
+
+impl Drop for ConnSlot {
+    fn drop(&mut self) {
+        let mut p = self.peers.lock().unwrap_or_else(|p| p.into_inner());
+        if let Some(n) = p.get_mut(&self.ip) {
+            *n -= 1;
+            if *n == 0 {
+                p.remove(&self.ip);
+            }
+        }
+    }
+}
+
+/// A slot for a new connection from `peer` (and whether it is one of the `/healthz`-only
+/// slots beyond `max_connections`), or `None` (logged) when it is to be closed.
+fn take_slot(
+    cfg: &ServerConfig,
+    permits: &Arc<Semaphore>,
+    healthz_permits: &Arc<Semaphore>,
+    peers: &Peers,
+    peer: SocketAddr,
+) -> Option<(ConnSlot, bool)> {
+    let ip = peer.ip();
+    let mut p = peers.lock().unwrap_or_else(|p| p.into_inner());
+    let n = p.get(&ip).copied().unwrap_or(0);
+    if n >= cfg.max_connections_per_peer {
+        tracing::warn!(
+            %peer,
+            "per-peer connection limit {} reached, dropping a connection",
+            cfg.max_connections_per_peer
+        );
+        return None;
+    }
+    let (permit, full) = match permits.clone().try_acquire_owned() {
+        Ok(x) => (x, false),
+        Err(_) => match healthz_permits.clone().try_acquire_owned() {
+            Ok(x) => {
+                tracing::warn!(
+                    %peer,
+                    "connection limit {} reached, serving /healthz only",
+                    cfg.max_connections
+                );
+                (x, true)
+            }
+            Err(_) => {
+                tracing::warn!(
+                    %peer,
+                    "connection limit {} reached, dropping a connection",
+                    cfg.max_connections
+                );
+                return None;
+            }
+        },
+    };
+    p.insert(ip, n + 1);
+    drop(p);
+    Some((
+        ConnSlot {
+            _permit: permit,
+            peers: peers.clone(),
+            ip,
+        },
+        full,
+    ))
 }
 
 /// A server running on a background task (handy for tests and for embedding).

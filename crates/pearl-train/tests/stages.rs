@@ -688,3 +688,94 @@ fn train_reward_resumes_exactly() -> anyhow::Result<()> {
     assert_eq!(scores[0].progress.len(), 2);
     Ok(())
 }
+
+fn copy_dir(src: &Path, dst: &Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dst)?;
+    for e in std::fs::read_dir(src)? {
+        let e = e?;
+        let to = dst.join(e.file_name());
+        if e.file_type()?.is_dir() {
+            copy_dir(&e.path(), &to)?;
+        } else {
+            std::fs::copy(e.path(), &to)?;
+        }
+    }
+    Ok(())
+}
+
+fn flip_tail(path: &Path) -> anyhow::Result<()> {
+    let mut b = std::fs::read(path)?;
+    let n = b.len();
+    for x in &mut b[n - 8..] {
+        *x ^= 0xa5;
+    }
+    std::fs::write(path, b)?;
+    Ok(())
+}
+
+/// A save interrupted between its renames leaves the new checkpoint in `.checkpoint.tmp` or
+/// only the previous one in `.checkpoint.old`: resume takes whichever is complete and
+/// verifies, exactly; a corrupted checkpoint is refused by file name.
+#[test]
+fn resume_recovers_from_an_interrupted_save() -> anyhow::Result<()> {
+    let (tmp, data) = fresh_dataset()?;
+    let full = tmp.path().join("full");
+    run_sft(&args(&data, &full, 4))?;
+    let half = tmp.path().join("half");
+    run_sft(&args(&data, &half, 2))?;
+    let st = std::fs::read_to_string(checkpoint_dir(&half).join("trainer_state.json"))?;
+    assert!(st.contains("optimizer.safetensors"), "{st}");
+    let manifest = pearl_model::checkpoint::read_manifest(&checkpoint_dir(&half))?;
+    assert!(manifest.hashes.contains_key("optimizer.safetensors"));
+
+    let resume_from = |run: &Path, name: &str| -> anyhow::Result<()> {
+        let out = tmp.path().join(name);
+        let mut a = args(&data, &out, 4);
+        a.resume = Some(run.to_path_buf());
+        run_sft(&a)?;
+        assert_eq!(max_diff(&weights(&full)?, &weights(&out)?)?, 0.0, "{name}");
+        Ok(())
+    };
+
+    // Crashed after moving the old checkpoint away, before moving the new one in.
+    let r1 = tmp.path().join("r1");
+    copy_dir(&half, &r1)?;
+    std::fs::rename(checkpoint_dir(&r1), r1.join(".checkpoint.tmp"))?;
+    assert_eq!(runner::resume_dir(&r1)?, r1.join(".checkpoint.tmp"));
+    resume_from(&r1, "r1_resumed")?;
+
+    // Crashed while writing the new one: `.checkpoint.tmp` is incomplete, the old one stays.
+    let r2 = tmp.path().join("r2");
+    copy_dir(&half, &r2)?;
+    std::fs::rename(checkpoint_dir(&r2), r2.join(".checkpoint.old"))?;
+    std::fs::create_dir_all(r2.join(".checkpoint.tmp"))?;
+    std::fs::copy(
+        r2.join(".checkpoint.old/model.safetensors"),
+        r2.join(".checkpoint.tmp/model.safetensors"),
+    )?;
+    // An incomplete `checkpoint/` (no trainer_state.json) does not count either.
+    std::fs::create_dir_all(checkpoint_dir(&r2))?;
+    assert_eq!(runner::resume_dir(&r2)?, r2.join(".checkpoint.old"));
+    resume_from(&r2, "r2_resumed")?;
+
+    // A complete but corrupted `.checkpoint.tmp` is passed over for `.checkpoint.old`.
+    let r3 = tmp.path().join("r3");
+    copy_dir(&half, &r3)?;
+    copy_dir(&checkpoint_dir(&r3), &r3.join(".checkpoint.old"))?;
+    std::fs::rename(checkpoint_dir(&r3), r3.join(".checkpoint.tmp"))?;
+    flip_tail(&r3.join(".checkpoint.tmp/optimizer.safetensors"))?;
+    assert_eq!(runner::resume_dir(&r3)?, r3.join(".checkpoint.old"));
+
+    // A corrupted `checkpoint/` is refused, naming the file.
+    let r4 = tmp.path().join("r4");
+    copy_dir(&half, &r4)?;
+    flip_tail(&checkpoint_dir(&r4).join("optimizer.safetensors"))?;
+    let mut a = args(&data, &tmp.path().join("r4_resumed"), 4);
+    a.resume = Some(r4.clone());
+    let e = format!("{:#}", run_sft(&a).expect_err("must refuse"));
+    assert!(
+        e.contains("optimizer.safetensors") && e.contains("does not match its recorded hash"),
+        "{e}"
+    );
+    Ok(())
+}

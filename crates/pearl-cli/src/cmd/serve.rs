@@ -74,6 +74,24 @@ pub struct ServeArgs {
     /// Idle connection timeout in seconds.
     #[arg(long, default_value_t = 120)]
     pub idle_timeout_s: u64,
+    /// Seconds a connection has to send a request head, after opening and after each answer
+    /// (the idle keep-alive timeout too; capped at --idle-timeout-s).
+    #[arg(long, default_value_t = 5)]
+    pub header_read_timeout_s: u64,
+    /// Concurrent connections, websockets included (a few more get `/healthz` only).
+    #[arg(long, default_value_t = 256)]
+    pub max_connections: usize,
+    /// Concurrent connections from one IP address.
+    #[arg(long, default_value_t = 64)]
+    pub max_connections_per_peer: usize,
+    /// Require this token on every endpoint but `/healthz` (`Authorization: Bearer TOKEN`,
+    /// `Authorization: Api-Key TOKEN` or `?token=TOKEN`). Default: env `PEARL_AUTH_TOKEN`.
+    #[arg(long)]
+    pub auth_token: Option<String>,
+    /// A browser `Origin` allowed to connect (repeatable). Requests with any other `Origin`
+    /// header get 403; clients that send none are not affected.
+    #[arg(long = "allow-origin")]
+    pub allow_origin: Vec<String>,
 }
 
 impl ServeArgs {
@@ -97,6 +115,15 @@ impl ServeArgs {
             max_batch: self.max_batch.max(1),
             max_request_bytes: self.max_request_bytes,
             idle_timeout: std::time::Duration::from_secs(self.idle_timeout_s.max(1)),
+            header_read_timeout: std::time::Duration::from_secs(self.header_read_timeout_s.max(1)),
+            max_connections: self.max_connections.max(1),
+            max_connections_per_peer: self.max_connections_per_peer.max(1),
+            auth_token: self
+                .auth_token
+                .clone()
+                .or_else(|| std::env::var("PEARL_AUTH_TOKEN").ok())
+                .filter(|t| !t.is_empty()),
+            allow_origins: self.allow_origin.clone(),
             ..ServerConfig::default()
         }
     }

@@ -4,7 +4,15 @@
 //! Resume is exact because nothing depends on hidden state: a step's batch is a function of
 //! (seed, step) (the loader seeks), a step's noise comes from `Rng::derive(seed, "step/n")`, and
 //! the checkpoint holds the weights, AdamW's moments and the step.
+//!
+//! A checkpoint is written into `.checkpoint.tmp` (every file and directory `fsync`ed, the
+//! SHA-256 of the weights and optimizer files recorded in `trainer_state.json`, written last),
+//! the previous one moved to `.checkpoint.old`, then the new one renamed into `checkpoint/`.
+//! Resume verifies those hashes and that every tensor is finite; when `checkpoint/` is missing
+//! or incomplete (no `trainer_state.json`), it takes a complete, verified `.checkpoint.tmp`,
+//! else `.checkpoint.old`, with a warning.
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use anyhow::Context;
@@ -79,6 +87,10 @@ pub struct TrainerState {
     /// How randomness is drawn; there is no stream position to restore.
     pub rng: String,
     pub batch_size: usize,
+    /// SHA-256 (hex) of the checkpoint's weights and optimizer files, by file name (empty in
+    /// checkpoints written before hashes were recorded: nothing is verified).
+    #[serde(default, skip_serializing_if = "BTreeMap::is_empty")]
+    pub hashes: BTreeMap<String, String>,
 }
 
 /// A parameter group with its own peak learning rate: every trainable weight whose name starts
@@ -184,6 +196,32 @@ fn step_rng(seed: u64, step: u64) -> Rng {
     Rng::derive(seed, &format!("step/{step}"))
 }
 
+/// Where an interrupted save leaves its new checkpoint.
+fn tmp_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join(format!(".{CHECKPOINT_DIR}.tmp"))
+}
+
+/// Where a save keeps the previous checkpoint until the new one is in place.
+fn old_dir(run_dir: &Path) -> PathBuf {
+    run_dir.join(format!(".{CHECKPOINT_DIR}.old"))
+}
+
+/// `fsync` every file and directory under `dir` (and `dir` itself).
+fn sync_tree(dir: &Path) -> anyhow::Result<()> {
+    for e in std::fs::read_dir(dir).with_context(|| format!("cannot list {}", dir.display()))? {
+        let p = e?.path();
+        let ft = std::fs::symlink_metadata(&p)?.file_type();
+        if ft.is_dir() {
+            sync_tree(&p)?;
+        } else if ft.is_file() {
+            std::fs::File::open(&p)
+                .and_then(|f| f.sync_all())
+                .with_context(|| format!("cannot sync {}", p.display()))?;
+        }
+    }
+    pearl_nn::io::sync_dir(dir)
+}
+
 /// Save into `run_dir/checkpoint` atomically: write a sibling temp dir, then swap it in.
 fn save_checkpoint<B>(
     stage: &dyn Stage<B>,
@@ -191,41 +229,111 @@ fn save_checkpoint<B>(
     state: &TrainerState,
     run_dir: &Path,
 ) -> anyhow::Result<()> {
-    let tmp = run_dir.join(format!(".{CHECKPOINT_DIR}.tmp"));
+    let tmp = tmp_dir(run_dir);
     if tmp.exists() {
         std::fs::remove_dir_all(&tmp)?;
     }
     std::fs::create_dir_all(&tmp)?;
     stage.save(&tmp, state.step)?;
-    candle_core::safetensors::save(&opt.state()?, tmp.join(OPTIMIZER_FILE))?;
-    std::fs::write(
-        tmp.join(TRAINER_STATE_FILE),
-        serde_json::to_string_pretty(state)?,
-    )?;
+    pearl_nn::io::save_tensors_atomic(&tmp.join(OPTIMIZER_FILE), &opt.state()?)?;
+    if tmp.join(pearl_model::checkpoint::MANIFEST_FILE).is_file() {
+        pearl_model::checkpoint::record_hash(&tmp, OPTIMIZER_FILE)?;
+    }
+    let mut state = state.clone();
+    state.hashes = BTreeMap::new();
+    for f in [stage.weights_file(), OPTIMIZER_FILE] {
+        state
+            .hashes
+            .insert(f.into(), pearl_nn::io::sha256_file(&tmp.join(f))?);
+    }
+    // Written last: its presence marks the directory complete.
+    pearl_nn::io::write_json_atomic(&tmp.join(TRAINER_STATE_FILE), &state)?;
+    sync_tree(&tmp)?;
     let dst = checkpoint_dir(run_dir);
-    let old = run_dir.join(format!(".{CHECKPOINT_DIR}.old"));
+    let old = old_dir(run_dir);
     if dst.exists() {
         if old.exists() {
             std::fs::remove_dir_all(&old)?;
         }
         std::fs::rename(&dst, &old)?;
+        pearl_nn::io::sync_dir(run_dir)?;
     }
     std::fs::rename(&tmp, &dst)?;
+    pearl_nn::io::sync_dir(run_dir)?;
     if old.exists() {
         std::fs::remove_dir_all(&old)?;
     }
     Ok(())
 }
 
-/// Load weights and optimizer state from `run_dir/checkpoint`; returns the step to continue at.
-fn resume<B>(stage: &dyn Stage<B>, opt: &mut AdamW, run_dir: &Path) -> anyhow::Result<u64> {
-    let dir = checkpoint_dir(run_dir);
+fn read_trainer_state(dir: &Path) -> anyhow::Result<TrainerState> {
     let st_path = dir.join(TRAINER_STATE_FILE);
-    let st: TrainerState = serde_json::from_str(
+    serde_json::from_str(
         &std::fs::read_to_string(&st_path)
             .with_context(|| format!("cannot resume: {} is missing", st_path.display()))?,
     )
-    .with_context(|| format!("invalid {}", st_path.display()))?;
+    .with_context(|| format!("invalid {}", st_path.display()))
+}
+
+/// Verify the hashes `st` (and the directory's `pearl.json`, where there is one) records.
+fn verify_checkpoint(dir: &Path, st: &TrainerState) -> anyhow::Result<()> {
+    for (f, h) in &st.hashes {
+        if Path::new(f).components().count() != 1 {
+            anyhow::bail!(
+                "{}: invalid file name `{f}`",
+                dir.join(TRAINER_STATE_FILE).display()
+            );
+        }
+        pearl_nn::io::verify_hash(&dir.join(f), h)?;
+    }
+    let m = dir.join(pearl_model::checkpoint::MANIFEST_FILE);
+    if m.is_file() {
+        let manifest = pearl_model::checkpoint::read_manifest(dir)?;
+        pearl_model::checkpoint::verify_hashes(dir, &manifest)?;
+    }
+    Ok(())
+}
+
+/// The checkpoint directory of `run_dir` to resume from: `checkpoint/` when it is complete
+/// (holds `trainer_state.json`); else the new half of an interrupted save (`.checkpoint.tmp`)
+/// when it is complete and verifies; else the previous checkpoint (`.checkpoint.old`).
+pub fn resume_dir(run_dir: &Path) -> anyhow::Result<PathBuf> {
+    let dir = checkpoint_dir(run_dir);
+    if dir.join(TRAINER_STATE_FILE).is_file() {
+        return Ok(dir);
+    }
+    let tmp = tmp_dir(run_dir);
+    if tmp.join(TRAINER_STATE_FILE).is_file() {
+        match read_trainer_state(&tmp).and_then(|st| verify_checkpoint(&tmp, &st)) {
+            Ok(()) => {
+                tracing::warn!(
+                    "{} is missing or incomplete (an interrupted save): resuming from {}",
+                    dir.display(),
+                    tmp.display()
+                );
+                return Ok(tmp);
+            }
+            Err(e) => tracing::warn!("{} is unusable: {e:#}", tmp.display()),
+        }
+    }
+    let old = old_dir(run_dir);
+    if old.join(TRAINER_STATE_FILE).is_file() {
+        tracing::warn!(
+            "{} is missing or incomplete (an interrupted save): resuming from the previous checkpoint {}",
+            dir.display(),
+            old.display()
+        );
+        return Ok(old);
+    }
+    Ok(dir)
+}
+
+/// Load weights and optimizer state from `run_dir/checkpoint` (or what an interrupted save
+/// left, [`resume_dir`]); returns the step to continue at.
+fn resume<B>(stage: &dyn Stage<B>, opt: &mut AdamW, run_dir: &Path) -> anyhow::Result<u64> {
+    let dir = resume_dir(run_dir)?;
+    let st = read_trainer_state(&dir)?;
+    verify_checkpoint(&dir, &st)?;
     if st.stage != stage.name() {
         anyhow::bail!(
             "cannot resume a `{}` run as `{}` ({})",
@@ -235,8 +343,10 @@ fn resume<B>(stage: &dyn Stage<B>, opt: &mut AdamW, run_dir: &Path) -> anyhow::R
         );
     }
     let w = dir.join(stage.weights_file());
+    pearl_nn::io::require_regular_file(&w)?;
     let tensors = candle_core::safetensors::load(&w, &candle_core::Device::Cpu)
         .with_context(|| format!("cannot read {}", w.display()))?;
+    pearl_nn::io::check_finite(&w, &tensors)?;
     for (name, _) in stage.store().vars() {
         let t = tensors
             .get(&name)
@@ -244,10 +354,11 @@ fn resume<B>(stage: &dyn Stage<B>, opt: &mut AdamW, run_dir: &Path) -> anyhow::R
         stage.store().set_var(&name, t)?;
     }
     let o = dir.join(OPTIMIZER_FILE);
-    opt.load_state(
-        &candle_core::safetensors::load(&o, &candle_core::Device::Cpu)
-            .with_context(|| format!("cannot read {}", o.display()))?,
-    )?;
+    pearl_nn::io::require_regular_file(&o)?;
+    let ot = candle_core::safetensors::load(&o, &candle_core::Device::Cpu)
+        .with_context(|| format!("cannot read {}", o.display()))?;
+    pearl_nn::io::check_finite(&o, &ot)?;
+    opt.load_state(&ot)?;
     Ok(st.step)
 }
 
@@ -328,6 +439,7 @@ where
         seed: args.seed,
         rng: "per-step streams Rng::derive(seed, \"step/<n>\")".into(),
         batch_size: o.batch_size,
+        hashes: BTreeMap::new(),
     };
     let t0 = std::time::Instant::now();
     for step in start..args.steps {
