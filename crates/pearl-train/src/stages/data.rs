@@ -123,6 +123,19 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
     })
 }
 
+/// [`setup`] into the run directory, then the `--world-model-config` override if given (the
+/// world-model stages' data).
+pub fn setup_with_world_model(
+    args: &StageArgs,
+    world_model_config: Option<&Path>,
+) -> anyhow::Result<DataSetup> {
+    let mut data = setup(args, &args.out)?;
+    if let Some(p) = world_model_config {
+        data.override_world_model(p)?;
+    }
+    Ok(data)
+}
+
 impl DataSetup {
     /// Replace the world-model section of the config with the whole `UwmConfig` in the JSON
     /// file `path` (`--world-model-config`), keeping the data's action width.

@@ -194,10 +194,7 @@ pub fn calibrate_latent_scale(
 /// the `UwmConfig` JSON at `world_model_config`, if any), then [`calibrate_latent_scale`] on
 /// up to 2048 frames.
 pub fn train(args: &StageArgs, world_model_config: Option<&Path>) -> anyhow::Result<LatentStats> {
-    let mut data = super::data::setup(args, &args.out)?;
-    if let Some(p) = world_model_config {
-        data.override_world_model(p)?;
-    }
+    let data = super::data::setup_with_world_model(args, world_model_config)?;
     let stage = VaeStage::new(&data.cfg, args.seed, &args.device)?;
     super::runner::run(
         &stage,

@@ -155,10 +155,7 @@ pub fn train(
     vae_run: &Path,
     world_model_config: Option<&Path>,
 ) -> anyhow::Result<PathBuf> {
-    let mut data = super::data::setup(args, &args.out)?;
-    if let Some(p) = world_model_config {
-        data.override_world_model(p)?;
-    }
+    let data = super::data::setup_with_world_model(args, world_model_config)?;
     let stage = WorldModelStage::new(&data.cfg, vae_run, args.seed, &args.device)?;
     super::runner::run(
         &stage,
