@@ -245,6 +245,15 @@ impl DualNoisePredictionNet {
         frozen_matmul_t(&p, &w)?.broadcast_add(&self.patch_b)
     }
 
+    /// Observation tokens plus the current-frame tokens of [`Self::split_condition`], if any.
+    pub fn embed_obs_with(&self, next_obs: &Tensor, cond_tok: Option<&Tensor>) -> Result<Tensor> {
+        let tok = self.embed_obs(next_obs)?;
+        match cond_tok {
+            Some(t) => tok + t,
+            None => Ok(tok),
+        }
+    }
+
     /// Split a condition `[global | latent]` (B, cond_dim) into the AdaLN part (B,
     /// global_cond_dim) and the current-frame tokens to add to the observation tokens
     /// (B, N_obs, D; `None` unless `latent_condition`).
@@ -330,10 +339,7 @@ impl DualNoisePredictionNet {
         )?;
         let (global, cond_tok) = self.split_condition(global_cond)?;
         let cond = Tensor::cat(&[&global, &temb], D::Minus1)?;
-        let mut obs_tok = self.embed_obs(next_obs)?;
-        if let Some(t) = cond_tok {
-            obs_tok = (obs_tok + t)?;
-        }
+        let obs_tok = self.embed_obs_with(next_obs, cond_tok.as_ref())?;
         let out = self.transformer(&self.embed_action(action)?, &obs_tok, &cond, train)?;
         Ok((self.decode_action(&out)?, self.decode_obs(&out)?))
     }

@@ -278,10 +278,10 @@ impl<C: LatentCodec> Uwm<C> {
             .contiguous()
     }
 
-    /// One denoiser output (per `prediction_type`) for the observation latent, the action tokens and the split
-    /// condition (`global`, current-frame tokens) given.
+    /// One denoiser output (noise, x0 or v per `prediction_type`) for the observation latent,
+    /// the action tokens and the split condition (`global`, current-frame tokens) given.
     #[allow(clippy::too_many_arguments)]
-    fn predict_obs_eps(
+    fn denoise_obs(
         &self,
         global: &Tensor,
         cond_tok: Option<&Tensor>,
@@ -299,10 +299,7 @@ impl<C: LatentCodec> Uwm<C> {
             &self.device,
         )?;
         let c = Tensor::cat(&[global, &temb], D::Minus1)?;
-        let mut obs_tok = self.net.embed_obs(x)?;
-        if let Some(t) = cond_tok {
-            obs_tok = (obs_tok + t)?;
-        }
+        let obs_tok = self.net.embed_obs_with(x, cond_tok)?;
         let out = self.net.transformer(action_tok, &obs_tok, &c, train)?;
         self.net.decode_obs(&out)
     }
@@ -409,7 +406,7 @@ impl<C: LatentCodec> Uwm<C> {
         let action = noise.action.to_device(&self.device)?.to_dtype(self.dtype)?;
         let action_tok = self.net.embed_action(&action)?;
         for &t in self.ddim.timesteps().iter().filter(|&&t| t <= t_max) {
-            let eps = self.predict_obs_eps(
+            let out = self.denoise_obs(
                 &global,
                 cond_tok.as_ref(),
                 &action_tok,
@@ -418,7 +415,7 @@ impl<C: LatentCodec> Uwm<C> {
                 t,
                 train,
             )?;
-            x = self.ddim.step(&eps, t, &x)?;
+            x = self.ddim.step(&out, t, &x)?;
         }
         Ok(x)
     }
