@@ -733,11 +733,11 @@ where
         stats.http_connections.fetch_add(1, Ordering::Relaxed);
         let _ = stream.set_nodelay(true);
         // The slot travels with each request so that a websocket keeps it until it ends.
-        let svc = if full {
-            TowerToHyperService::new(healthz_only.clone())
-        } else {
-            TowerToHyperService::new(app.clone().layer(axum::Extension(slot.clone())))
-        };
+        let router = if full { &healthz_only } else { &app };
+        let svc = TowerToHyperService::new(tower_layer::Layer::layer(
+            &axum::Extension(slot.clone()),
+            router.clone(),
+        ));
         let mut sd = sd_rx.clone();
         let head_timeout = cfg.header_read_timeout.min(cfg.idle_timeout);
         let grace = cfg.shutdown_grace;

@@ -112,12 +112,12 @@ impl ServeArgs {
     fn server_config(&self) -> ServerConfig {
         ServerConfig {
             batch_wait: std::time::Duration::from_millis(self.batch_wait_ms),
-            max_batch: self.max_batch.max(1),
+            max_batch: self.max_batch,
             max_request_bytes: self.max_request_bytes,
-            idle_timeout: std::time::Duration::from_secs(self.idle_timeout_s.max(1)),
-            header_read_timeout: std::time::Duration::from_secs(self.header_read_timeout_s.max(1)),
-            max_connections: self.max_connections.max(1),
-            max_connections_per_peer: self.max_connections_per_peer.max(1),
+            idle_timeout: std::time::Duration::from_secs(self.idle_timeout_s),
+            header_read_timeout: std::time::Duration::from_secs(self.header_read_timeout_s),
+            max_connections: self.max_connections,
+            max_connections_per_peer: self.max_connections_per_peer,
             auth_token: self
                 .auth_token
                 .clone()
