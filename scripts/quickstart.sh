@@ -3,7 +3,7 @@
 # the frozen world model on them, train PearlVLA against it, then evaluate the policy in
 # Meta-World. The world model is the committed one (assets/small-world-model, made by
 # scripts/train_world_model.sh on the 45 other MT50 tasks' video), as the paper starts from a
-# post-trained UWM; TRAIN_WM=1 retrains it first (~2 h more). Sized for a 2-core machine
+# post-trained UWM; TRAIN_WM=1 retrains it first (~1.5 h more). Sized for a 2-core machine
 # (about an hour); scale the SFT steps with STEPS_SCALE=2 etc.
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -174,7 +174,17 @@ pub fn record_hash(dir: &Path, rel: &str) -> anyhow::Result<()> {
 /// Verify every file whose hash the manifest of `dir` records and that is present (a missing
 /// one is reported where it is needed); the error names the file.
 pub fn verify_hashes(dir: &Path, manifest: &Manifest) -> anyhow::Result<()> {
-    for (rel, h) in &manifest.hashes {
+    verify_hashes_where(dir, manifest, |_| true)
+}
+
+/// [`verify_hashes`] for the recorded files whose relative path satisfies `keep` (loading a
+/// policy verifies what it reads, not the trainer's optimizer state).
+pub fn verify_hashes_where(
+    dir: &Path,
+    manifest: &Manifest,
+    keep: impl Fn(&str) -> bool,
+) -> anyhow::Result<()> {
+    for (rel, h) in manifest.hashes.iter().filter(|(rel, _)| keep(rel)) {
         let rp = Path::new(rel);
         if rp.is_absolute() || rp.components().any(|c| c == Component::ParentDir) {
             anyhow::bail!(
@@ -394,7 +404,10 @@ pub fn load(
     if let Some(wm) = &manifest.frozen.world_model {
         confine_world_model(dir, &manifest.format, wm)?;
     }
-    verify_hashes(dir, &manifest)?;
+    let world_model = manifest.frozen.world_model.clone();
+    verify_hashes_where(dir, &manifest, |rel| {
+        rel == WEIGHTS_FILE || world_model.as_deref().is_some_and(|w| Path::new(rel) == w)
+    })?;
     manifest.frozen.backbone = manifest
         .frozen
         .backbone

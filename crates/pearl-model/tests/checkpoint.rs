@@ -107,6 +107,16 @@ fn corrupted_or_non_finite_weights_are_refused_by_name() -> anyhow::Result<()> {
     assert!(m.hashes.contains_key(checkpoint::WEIGHTS_FILE), "{m:?}");
     checkpoint::load(dir.path(), None, trainable_sft, DType::F32, &Device::Cpu)?;
 
+    // Loading verifies the files it reads, not other recorded ones (a trainer's optimizer state).
+    let other = dir.path().join("optimizer.safetensors");
+    std::fs::write(&other, b"state")?;
+    checkpoint::record_hash(dir.path(), "optimizer.safetensors")?;
+    std::fs::write(&other, b"changed")?;
+    checkpoint::load(dir.path(), None, trainable_sft, DType::F32, &Device::Cpu)?;
+    assert!(
+        checkpoint::verify_hashes(dir.path(), &checkpoint::read_manifest(dir.path())?).is_err()
+    );
+
     // Flip bytes inside the tensor data (past the header): the hash names the file.
     let w = dir.path().join(checkpoint::WEIGHTS_FILE);
     let clean = std::fs::read(&w)?;
