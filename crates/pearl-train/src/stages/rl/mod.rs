@@ -52,17 +52,16 @@ pub fn prompt_input(b: &BatchTensors, bos_id: u32, pad_id: u32) -> anyhow::Resul
     )?)
 }
 
-/// The prompt ids of a checkpoint: BOS by [`PromptTokenizer::bos_id_or`] (the rule the data
-/// set-up wrote into the config) on its `tokenizer.json`, pad the tokenizer's; the config's ids
-/// when the checkpoint holds no tokenizer.
+/// The prompt ids of a checkpoint: the runtime's rule ([`pearl_runtime::PromptIds::of`]) on
+/// its `tokenizer.json`; the config's ids when the checkpoint holds no tokenizer.
 fn checkpoint_prompt_ids(dir: &Path, cfg: &PearlConfig) -> anyhow::Result<(u32, u32)> {
     let llm = &cfg.backbone.llm;
     let path = dir.join(TOKENIZER_FILE);
     if !path.exists() {
         return Ok((llm.bos_token_id, llm.pad_token_id));
     }
-    let tok = PromptTokenizer::for_preset(&path, &cfg.preset)?;
-    Ok((tok.bos_id_or(llm.bos_token_id), tok.pad_id()))
+    let ids = pearl_runtime::PromptIds::of(&PromptTokenizer::for_preset(&path, &cfg.preset)?, cfg);
+    Ok((ids.bos, ids.pad))
 }
 
 /// The optimizer groups of Table 7: RefineNet at `lr_refine`, FutureEncoder at `lr_future`.
