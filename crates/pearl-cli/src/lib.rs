@@ -44,6 +44,8 @@ pub enum Command {
     Eval(cmd::eval::EvalArgs),
     /// Policy-query latency table (paper Table 8 shape).
     Bench(cmd::bench::BenchArgs),
+    /// The paper's ablations (K, H, world-model controls, seeds) as one resumable study.
+    Study(cmd::study::StudyArgs),
     /// PNG training curves of a run directory.
     Plot(cmd::plot::PlotArgs),
     /// Datasets: statistics and contact sheets.
@@ -62,6 +64,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::WmEval(a) => cmd::wm_eval::run(a),
         Command::Plot(a) => cmd::plot::run(a),
         Command::Bench(a) => cmd::bench::run(a),
+        Command::Study(a) => cmd::study::run(a),
         Command::Eval(a) => cmd::eval::run(a),
         Command::Serve(a) => cmd::serve::run(a),
         Command::TrainReward(a) => cmd::train_reward::run(a),

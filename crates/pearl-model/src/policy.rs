@@ -100,6 +100,8 @@ impl PearlPolicy {
             refine_net: RefineNet::new(r, vb.pp("refine_net"))?,
             patch: wm.patch,
             detach_world_model: r.detach_world_model,
+            future_control: r.future_control,
+            future_bank: Default::default(),
         };
         Ok(Self {
             cfg: cfg.clone(),

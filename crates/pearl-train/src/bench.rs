@@ -5,8 +5,9 @@
 use std::path::PathBuf;
 use std::time::Instant;
 
-use candle_core::{DType, Device};
+use candle_core::{DType, Device, Tensor};
 use pearl_model::params::trainable_sft;
+use pearl_model::policy::build_world_model;
 use pearl_model::synthetic::synthetic_input;
 use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
 use pearl_nn::optim::{clip_grad_norm, vars_of, AdamW, AdamWConfig};
@@ -106,6 +107,46 @@ fn quantile(v: &mut [f64], q: f64) -> f64 {
     v[i]
 }
 
+/// Waits for `t` (reads one element back to the host), whatever its dtype.
+fn sync(t: &Tensor) -> anyhow::Result<()> {
+    let _ = t
+        .flatten_all()?
+        .get(0)?
+        .to_dtype(DType::F32)?
+        .to_scalar::<f32>()?;
+    Ok(())
+}
+
+/// Freshly initialised `cfg` weights (seed 0) for a `dtype` benchmark: the policy in `dtype`
+/// around a frozen world model kept in f32, as the supervised stage builds it for bf16.
+fn mixed_precision_policy(
+    cfg: &PearlConfig,
+    dtype: DType,
+    dev: &Device,
+) -> anyhow::Result<(ParamStore, PearlPolicy)> {
+    let store = ParamStore::new(0, trainable_sft);
+    let wm = build_world_model(cfg, store.vb(DType::F32, dev).pp("world_model"))?;
+    let policy = PearlPolicy::with_world_model(cfg, store.vb(dtype, dev), wm)?;
+    Ok((store, policy))
+}
+
+/// `input` with its images and proprio in `dtype` (the token ids stay integers).
+fn input_in(input: PolicyInput, dtype: DType) -> anyhow::Result<PolicyInput> {
+    Ok(PolicyInput {
+        images: input.images.to_dtype(dtype)?,
+        proprio: input.proprio.to_dtype(dtype)?,
+        ..input
+    })
+}
+
+fn check_precision(dtype: DType) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        matches!(dtype, DType::F32 | DType::BF16),
+        "bench precision must be f32 or bf16, got {dtype:?}"
+    );
+    Ok(())
+}
+
 /// One inference query, timed per stage (same computation as `PearlPolicy::forward`).
 fn timed_query(
     policy: &PearlPolicy,
@@ -117,13 +158,13 @@ fn timed_query(
     let t = Instant::now();
     let (z_vis, z_tilde0) = policy.encode(input, false)?;
     let loop_ = policy.refinement();
-    let eps = rng.randn(z_tilde0.shape(), DType::F32, z_tilde0.device())?;
+    let eps = rng.randn(z_tilde0.shape(), z_tilde0.dtype(), z_tilde0.device())?;
     let mut z = loop_.schedule.init_plan(&z_tilde0, &eps)?;
-    let _ = z.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+    sync(&z)?;
     s.backbone = ms(t);
     let t = Instant::now();
     let q_anchor = loop_.composer.anchor(&z_vis, false)?;
-    let noise = policy.rollout_noise(z.dim(0)?, rng, DType::F32)?;
+    let noise = policy.rollout_noise(z.dim(0)?, rng, z_vis.dtype())?;
     s.refine += ms(t);
     let wm = policy.world_model().as_ref();
     for r in 0..k {
@@ -132,33 +173,38 @@ fn timed_query(
         s.refine += ms(t);
         let t = Instant::now();
         let o = loop_.imagine(wm, &q, &noise, false)?;
-        let _ = o.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+        sync(&o)?;
         s.world_model += ms(t);
         let t = Instant::now();
         let summary = loop_.summarize(&o, false)?;
         let delta = loop_.residual(&z_vis, &z, &summary, r, false)?;
         z = loop_.schedule.write_back_update(&z, &delta, r)?;
-        let _ = z.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+        sync(&z)?;
         s.refine += ms(t);
     }
     let t = Instant::now();
     let a = policy.action_head().forward_t(&z, false)?;
-    let _ = a.flatten_all()?.get(0)?.to_scalar::<f32>()?;
+    sync(&a)?;
     s.head = ms(t);
     Ok(s)
 }
 
-/// Query latency of `policy` with `k` rounds on batches of `batch` synthetic observations.
+/// Query latency of `model` (built for `cfg`, weights in `dtype`) with `k` rounds on batches of
+/// `batch` synthetic observations.
 fn query_timing(
-    policy: &Policy,
+    cfg: &PearlConfig,
+    model: &PearlPolicy,
+    dtype: DType,
     k: usize,
     batch: usize,
     iters: usize,
     dev: &Device,
 ) -> anyhow::Result<QueryTiming> {
-    let (cfg, model) = (policy.config(), policy.model());
     let mut rng = Rng::new(1);
-    let input = synthetic_input(cfg, batch, PROMPT_TOKENS, &mut rng, dev)?;
+    let input = input_in(
+        synthetic_input(cfg, batch, PROMPT_TOKENS, &mut rng, dev)?,
+        dtype,
+    )?;
     for _ in 0..WARMUP_QUERIES {
         timed_query(model, &input, k, &mut rng)?;
     }
@@ -181,8 +227,36 @@ fn query_timing(
 
 /// Every query setting of `spec`, each row handed to `row` as soon as it is measured. The
 /// policy is the checkpoint's (its own chunk length), or the preset's at each horizon.
-pub fn query_latencies(spec: &BenchSpec, mut row: impl FnMut(&QueryTiming)) -> anyhow::Result<()> {
+pub fn query_latencies(spec: &BenchSpec, row: impl FnMut(&QueryTiming)) -> anyhow::Result<()> {
+    query_latencies_in(spec, DType::F32, row)
+}
+
+/// [`query_latencies`] in compute precision `dtype`: `F32`, or `BF16` (freshly initialised
+/// weights only: the policy in bf16 around the f32 frozen world model, as bf16 training runs it).
+pub fn query_latencies_in(
+    spec: &BenchSpec,
+    dtype: DType,
+    mut row: impl FnMut(&QueryTiming),
+) -> anyhow::Result<()> {
+    check_precision(dtype)?;
     let dev = &spec.device;
+    if dtype != DType::F32 {
+        anyhow::ensure!(
+            spec.checkpoint.is_none(),
+            "bench: a checkpoint is timed in f32 only (drop --precision or --checkpoint)"
+        );
+        for &h in &spec.horizons {
+            let mut cfg = PearlConfig::preset(&spec.preset)?;
+            cfg.action_head.horizon = h;
+            let (_store, model) = mixed_precision_policy(&cfg, dtype, dev)?;
+            for &k in &spec.ks {
+                for &b in &spec.batches {
+                    row(&query_timing(&cfg, &model, dtype, k, b, spec.iters, dev)?);
+                }
+            }
+        }
+        return Ok(());
+    }
     let horizons = match spec.checkpoint {
         Some(_) => &[0][..],
         None => &spec.horizons[..],
@@ -198,7 +272,8 @@ pub fn query_latencies(spec: &BenchSpec, mut row: impl FnMut(&QueryTiming)) -> a
         };
         for &k in &spec.ks {
             for &b in &spec.batches {
-                row(&query_timing(&policy, k, b, spec.iters, dev)?);
+                let (cfg, model) = (policy.config(), policy.model());
+                row(&query_timing(cfg, model, dtype, k, b, spec.iters, dev)?);
             }
         }
     }
@@ -208,21 +283,32 @@ pub fn query_latencies(spec: &BenchSpec, mut row: impl FnMut(&QueryTiming)) -> a
 /// Median and p90 wall time (ms) of SFT-style training steps: forward with the differentiable
 /// ops, `25 * action MSE`, backward through the frozen world model, global-norm clipping and the
 /// fused AdamW update of every SFT-trainable tensor (the teacher condition and the DCT /
-/// alignment terms are left out, as in `benches/torch_policy/torch_policy.py --train`).
+/// alignment terms are left out, as in `benches/torch_policy/torch_policy.py --train`). In
+/// `BF16` the policy's weights, activations and gradients are bf16 (the world model, the loss
+/// and AdamW's master weights f32), as the supervised stage trains.
 fn train_step_times(
     cfg: &PearlConfig,
     k: usize,
     b: usize,
     iters: usize,
+    dtype: DType,
     dev: &Device,
 ) -> anyhow::Result<(f64, f64)> {
-    let store = ParamStore::new(0, trainable_sft);
-    let policy = PearlPolicy::new(cfg, store.vb(DType::F32, dev))?;
+    let (store, policy) = if dtype == DType::F32 {
+        let store = ParamStore::new(0, trainable_sft);
+        let policy = PearlPolicy::new(cfg, store.vb(DType::F32, dev))?;
+        (store, policy)
+    } else {
+        mixed_precision_policy(cfg, dtype, dev)?
+    };
     let vars = store.vars();
     let var_list = vars_of(&vars);
     let mut opt = AdamW::new(vars, AdamWConfig::paper_sft())?;
     let mut rng = Rng::new(1);
-    let input = synthetic_input(cfg, b, PROMPT_TOKENS, &mut rng, dev)?;
+    let input = input_in(
+        synthetic_input(cfg, b, PROMPT_TOKENS, &mut rng, dev)?,
+        dtype,
+    )?;
     let (h, ad) = (cfg.action_head.horizon, cfg.action_head.action_dim);
     let target = rng.randn((b, h, ad), DType::F32, dev)?;
     let opts = ForwardOptions {
@@ -234,10 +320,12 @@ fn train_step_times(
     for i in 0..iters + 1 {
         let t = Instant::now();
         let out = policy.forward(&input, opts, &mut rng)?;
-        let loss = (crate::losses::action_mse(&out.actions, &target)? * 25.0)?;
+        let actions = out.actions.to_dtype(DType::F32)?;
+        let loss = (crate::losses::action_mse(&actions, &target)? * 25.0)?;
         let mut grads = loss.backward()?;
         clip_grad_norm(&mut grads, &var_list, 1.0)?;
         opt.step(&grads)?;
+        dev.synchronize()?; // the update has run (GPU work is queued)
         if i > 0 {
             lat.push(ms(t)); // the first step allocates the optimizer state
         }
@@ -249,15 +337,25 @@ fn train_step_times(
 /// handed to `row` as soon as it is measured.
 pub fn train_step_latencies(
     spec: &BenchSpec,
+    row: impl FnMut(&TrainStepTiming),
+) -> anyhow::Result<()> {
+    train_step_latencies_in(spec, DType::F32, row)
+}
+
+/// [`train_step_latencies`] in compute precision `dtype` (`F32` or `BF16`).
+pub fn train_step_latencies_in(
+    spec: &BenchSpec,
+    dtype: DType,
     mut row: impl FnMut(&TrainStepTiming),
 ) -> anyhow::Result<()> {
+    check_precision(dtype)?;
     for &h in &spec.horizons {
         let mut cfg = PearlConfig::preset(&spec.preset)?;
         cfg.action_head.horizon = h;
         for &k in &spec.ks {
             for &b in &spec.batches {
                 let (median_ms, p90_ms) =
-                    train_step_times(&cfg, k, b, spec.iters.max(1), &spec.device)?;
+                    train_step_times(&cfg, k, b, spec.iters.max(1), dtype, &spec.device)?;
                 row(&TrainStepTiming {
                     k,
                     horizon: h,

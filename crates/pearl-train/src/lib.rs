@@ -12,6 +12,7 @@ pub mod metrics;
 pub mod plot;
 pub mod progress;
 pub mod stages;
+pub mod study;
 pub mod wm_eval;
 
 pub use pearl_nn::optim::{

@@ -4,7 +4,7 @@
 use std::path::PathBuf;
 
 use clap::Args;
-use pearl_train::bench::{query_latencies, train_step_latencies, BenchSpec};
+use pearl_train::bench::{query_latencies_in, train_step_latencies_in, BenchSpec};
 
 use super::args::DeviceArg;
 
@@ -33,11 +33,32 @@ pub struct BenchArgs {
     /// initialised `--preset` weights; its own chunk length is measured (`--horizon` unused).
     #[arg(long, conflicts_with = "train")]
     pub checkpoint: Option<PathBuf>,
+    /// Time freshly initialised `--preset` weights (what happens without `--checkpoint`; the
+    /// flag only says so explicitly).
+    #[arg(long, conflicts_with = "checkpoint")]
+    pub random_init: bool,
+    /// Compute precision: `f32`, or `bf16` (the policy in bf16 around the f32 frozen world
+    /// model, as `pearl train --precision bf16` runs it; freshly initialised weights only).
+    #[arg(long, default_value = "f32")]
+    pub precision: String,
+    /// One JSON object per measured setting (a line each) instead of the Markdown table.
+    #[arg(long)]
+    pub json: bool,
     #[command(flatten)]
     pub device: DeviceArg,
 }
 
+fn precision(name: &str) -> anyhow::Result<candle_core::DType> {
+    match name {
+        "f32" => Ok(candle_core::DType::F32),
+        "bf16" => Ok(candle_core::DType::BF16),
+        other => anyhow::bail!("unknown --precision `{other}` (f32 or bf16)"),
+    }
+}
+
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {
+    let dtype = precision(&a.precision)?;
+    let (json, prec) = (a.json, a.precision.clone());
     let spec = BenchSpec {
         preset: a.preset,
         checkpoint: a.checkpoint,
@@ -47,20 +68,48 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         iters: a.iters,
         device: a.device.device()?,
     };
+    let preset = spec.preset.clone();
     if a.train {
-        println!("| K | H | batch | train step median (ms) | p90 (ms) |");
-        println!("|---|---|---|---|---|");
-        return train_step_latencies(&spec, |r| {
+        if !json {
+            println!("| K | H | batch | train step median (ms) | p90 (ms) |");
+            println!("|---|---|---|---|---|");
+        }
+        return train_step_latencies_in(&spec, dtype, |r| {
+            if json {
+                let row = serde_json::json!({
+                    "kind": "train_step", "preset": preset, "precision": prec,
+                    "k": r.k, "horizon": r.horizon, "batch": r.batch,
+                    "median_ms": r.median_ms, "p90_ms": r.p90_ms,
+                });
+                println!("{row}");
+                return;
+            }
             println!(
                 "| {} | {} | {} | {:.1} | {:.1} |",
                 r.k, r.horizon, r.batch, r.median_ms, r.p90_ms
             )
         });
     }
-    println!("| K | H | batch | latency median (ms) | p90 (ms) | throughput (Hz) | backbone | world model | refine | head |");
-    println!("|---|---|---|---|---|---|---|---|---|---|");
-    query_latencies(&spec, |r| {
+    if !json {
+        println!("| K | H | batch | latency median (ms) | p90 (ms) | throughput (Hz) | backbone | world model | refine | head |");
+        println!("|---|---|---|---|---|---|---|---|---|---|");
+    }
+    query_latencies_in(&spec, dtype, |r| {
         let s = &r.share;
+        if json {
+            let row = serde_json::json!({
+                "kind": "query", "preset": preset, "precision": prec,
+                "k": r.k, "horizon": r.horizon, "batch": r.batch,
+                "median_ms": r.median_ms, "p90_ms": r.p90_ms,
+                "throughput_hz": r.throughput_hz(),
+                "share_percent": {
+                    "backbone": s.backbone, "world_model": s.world_model,
+                    "refine": s.refine, "head": s.head,
+                },
+            });
+            println!("{row}");
+            return;
+        }
         println!(
             "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.0}% | {:.0}% | {:.0}% | {:.0}% |",
             r.k,
@@ -75,6 +124,9 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             s.head
         )
     })?;
+    if json {
+        return Ok(());
+    }
     println!("\nthroughput = H * 1000 / median latency (actions per second of one client; batch > 1 serves that many clients at once)");
     Ok(())
 }

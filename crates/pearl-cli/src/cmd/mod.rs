@@ -7,6 +7,7 @@ pub mod info;
 pub mod plot;
 pub mod rl;
 pub mod serve;
+pub mod study;
 pub mod train;
 pub mod train_reward;
 pub mod wm_eval;

@@ -3,6 +3,7 @@
 use std::path::{Path, PathBuf};
 
 use clap::Args;
+use pearl_model::refine::{FutureControl, RefineMemory};
 use pearl_train::stages::runner::checkpoint_dir;
 use pearl_train::stages::sft::SftOptions;
 use pearl_train::stages::StageArgs;
@@ -78,6 +79,17 @@ pub struct TrainArgs {
     /// AdamW master weights; meant for `--device cuda`, also runs on the CPU).
     #[arg(long, default_value = "f32")]
     pub precision: String,
+    /// Action-chunk length H (paper 8; the serve and eval path follows the checkpoint's).
+    #[arg(long)]
+    pub horizon: Option<usize>,
+    /// What RefineNet cross-attends to: `future` (s_k, the paper's) or `future_and_visual`
+    /// (`[s_k, z_vis]`, an ablation).
+    #[arg(long)]
+    pub refine_memory: Option<String>,
+    /// The future the FutureEncoder reads: `imagined` (the method), or the ablation controls
+    /// `shuffled` (another sample's) and `zeros`; the checkpoint keeps it for evaluation.
+    #[arg(long)]
+    pub future_control: Option<String>,
 }
 
 fn precision(name: &str) -> anyhow::Result<candle_core::DType> {
@@ -149,6 +161,17 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
         mse_warmup: x.mse_warmup,
         train_backbone,
         dtype: precision(&x.precision)?,
+        horizon: x.horizon,
+        memory: x
+            .refine_memory
+            .as_deref()
+            .map(RefineMemory::parse)
+            .transpose()?,
+        future_control: x
+            .future_control
+            .as_deref()
+            .map(FutureControl::parse)
+            .transpose()?,
     };
     pearl_train::stages::sft::train(&a, &o)?;
     finish(&a.out)

@@ -10,12 +10,15 @@
 
 pub mod composer;
 pub mod diagnostics;
+pub mod future_control;
 pub mod future_encoder;
 pub mod refine_net;
 pub mod rollout;
 pub mod schedule;
 
 use serde::{Deserialize, Serialize};
+
+pub use future_control::FutureControl;
 
 /// Latent-refinement hyper-parameters (Table 9, "Latent refinement").
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -49,6 +52,9 @@ pub struct RefineConfig {
     /// before this field existed used `[s_k, z_vis]`, so that is what a missing field reads as.
     #[serde(default = "RefineMemory::legacy")]
     pub memory: RefineMemory,
+    /// What the FutureEncoder reads: the imagined future (the method) or an ablation control.
+    #[serde(default)]
+    pub future_control: FutureControl,
 }
 
 /// RefineNet's cross-attention memory.
@@ -64,8 +70,21 @@ pub enum RefineMemory {
 }
 
 impl RefineMemory {
+    pub const NAMES: [&'static str; 2] = ["future", "future_and_visual"];
+
     fn legacy() -> Self {
         RefineMemory::FutureAndVisual
+    }
+
+    pub fn parse(name: &str) -> anyhow::Result<Self> {
+        match name {
+            "future" => Ok(Self::Future),
+            "future_and_visual" => Ok(Self::FutureAndVisual),
+            other => anyhow::bail!(
+                "unknown RefineNet memory `{other}` (known: {})",
+                Self::NAMES.join(", ")
+            ),
+        }
     }
 }
 
@@ -87,6 +106,7 @@ impl RefineConfig {
             modulation_init_std: 1e-3,
             detach_world_model: false,
             memory: RefineMemory::Future,
+            future_control: FutureControl::Imagined,
         }
     }
 

@@ -6,6 +6,7 @@ use pearl_world_model::patch::patchify;
 use pearl_world_model::{LatentWorldModel, RolloutNoise};
 
 use super::composer::WorldQueryComposer;
+use super::future_control::{FutureBank, FutureControl};
 use super::future_encoder::{FutureEncoder, FutureSummary};
 use super::refine_net::RefineNet;
 use super::schedule::RefineSchedule;
@@ -53,6 +54,10 @@ pub struct RefinementLoop {
     pub refine_net: RefineNet,
     pub patch: [usize; 3],
     pub detach_world_model: bool,
+    /// What the FutureEncoder reads (the imagined future, or an ablation control).
+    pub future_control: FutureControl,
+    /// Recent inference-time futures, for `FutureControl::Shuffled` at batch 1.
+    pub future_bank: FutureBank,
 }
 
 impl RefinementLoop {
@@ -72,6 +77,30 @@ impl RefinementLoop {
             Ok(o.detach())
         } else {
             Ok(o)
+        }
+    }
+
+    /// The future round k's FutureEncoder reads under `future_control`: `o_k` itself, another
+    /// sample's (shuffled) or zeros (the world model is not called).
+    pub fn controlled_future(
+        &self,
+        wm: &dyn LatentWorldModel,
+        q_k: &Tensor,
+        noise: &RolloutNoise,
+        k: usize,
+        train: bool,
+    ) -> Result<Tensor> {
+        match self.future_control {
+            FutureControl::Imagined => self.imagine(wm, q_k, noise, train),
+            FutureControl::Shuffled => {
+                let o = self.imagine(wm, q_k, noise, train)?;
+                self.future_bank.shuffled(&o, k, train)
+            }
+            FutureControl::Zeros => {
+                let mut shape = vec![q_k.dim(0)?];
+                shape.extend(wm.latent_shape());
+                Tensor::zeros(shape, q_k.dtype(), q_k.device())
+            }
         }
     }
 
@@ -108,7 +137,7 @@ impl RefinementLoop {
         train: bool,
     ) -> Result<RoundTrace> {
         let q = self.composer.query(q_anchor, z_k, k, train)?;
-        let o = self.imagine(wm, &q, noise, train)?;
+        let o = self.controlled_future(wm, &q, noise, k, train)?;
         let s = self.summarize(&o, train)?;
         let delta = self.residual(z_vis, z_k, &s, k, train)?;
         Ok(RoundTrace {

@@ -10,6 +10,7 @@ use pearl_model::checkpoint::{self, FrozenSources, Manifest, STATS_FILE, TOKENIZ
 use pearl_model::params::sft_rule;
 use pearl_model::policy::build_world_model;
 use pearl_model::refine::diagnostics::{round_magnitudes, PlanSensitivity, RoundMagnitudes};
+use pearl_model::refine::{FutureControl, RefineMemory};
 use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
@@ -35,6 +36,12 @@ pub struct SftOptions {
     pub train_backbone: Option<bool>,
     /// Compute precision, `F32` or `BF16`.
     pub dtype: DType,
+    /// Action-chunk length H (the data's chunks and the head's queries follow it).
+    pub horizon: Option<usize>,
+    /// What RefineNet cross-attends to (ablation: `[s_k, z_vis]`).
+    pub memory: Option<RefineMemory>,
+    /// The future the FutureEncoder reads (ablation: shuffled or zeros).
+    pub future_control: Option<FutureControl>,
 }
 
 impl Default for SftOptions {
@@ -46,6 +53,9 @@ impl Default for SftOptions {
             mse_warmup: None,
             train_backbone: None,
             dtype: DType::F32,
+            horizon: None,
+            memory: None,
+            future_control: None,
         }
     }
 }
@@ -57,10 +67,23 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
             "`pearl train` takes one --dataset (the policy's demonstrations); several are for train-vae / train-wm"
         );
     }
-    let data = super::data::setup(args, &args.out)?;
+    let mut data = super::data::setup(args, &args.out)?;
     let mut cfg = data.cfg.clone();
     if let Some(k) = o.k {
         cfg.refine.k = k;
+    }
+    if let Some(h) = o.horizon {
+        if h == 0 {
+            anyhow::bail!("--horizon must be at least 1");
+        }
+        cfg.action_head.horizon = h;
+        data.spec.horizon = h;
+    }
+    if let Some(m) = o.memory {
+        cfg.refine.memory = m;
+    }
+    if let Some(c) = o.future_control {
+        cfg.refine.future_control = c;
     }
     if let Some(w) = o.mse_warmup {
         cfg.training.mse_warmup_steps = w;

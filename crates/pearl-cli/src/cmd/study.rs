@@ -1,0 +1,41 @@
+//! `pearl study`: the ablation study of a `study.json` (`pearl_train::study`).
+
+use std::path::PathBuf;
+
+use clap::Args;
+
+#[derive(Args)]
+pub struct StudyArgs {
+    /// The study: dataset, world model, recipe, evaluation and arms (see docs/study.md;
+    /// `configs/study_metaworld.json` is the paper's ablations on the quickstart's tasks).
+    #[arg(long)]
+    pub config: PathBuf,
+    /// Study directory (`arms/<name>/{sft,eval}`, study.json, study.md, study.png). Arms whose
+    /// checkpoint or evaluation exists are not redone.
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Only rewrite the report from what `--out` holds (no training, no evaluation).
+    #[arg(long)]
+    pub report_only: bool,
+    /// Timed queries per K of the latency table.
+    #[arg(long, default_value_t = 20)]
+    pub bench_iters: usize,
+}
+
+pub fn run(a: StudyArgs) -> anyhow::Result<()> {
+    let outputs = if a.report_only {
+        let study = pearl_train::study::StudyConfig::load(&a.config)?;
+        pearl_train::study::write_report(&a.out, &study, a.bench_iters)?
+    } else {
+        let exe = std::env::current_exe()?;
+        pearl_train::study::run(&exe, &a.config, &a.out, a.bench_iters)?
+    };
+    print!("{}", outputs.report.markdown());
+    eprintln!(
+        "study: {}\ntable: {}\nplot: {}",
+        outputs.json.display(),
+        outputs.markdown.display(),
+        outputs.plot.display()
+    );
+    Ok(())
+}

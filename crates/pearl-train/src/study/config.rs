@@ -1,0 +1,324 @@
+//! `study.json`: the arms of an ablation study and the recipe they share.
+
+use std::collections::HashSet;
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use serde::{Deserialize, Serialize};
+
+/// The SFT recipe every trained arm shares (the quickstart's by default).
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Recipe {
+    pub steps: u64,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup: u64,
+    pub mse_warmup: usize,
+    pub val_every: u64,
+    pub ckpt_every: u64,
+}
+
+impl Default for Recipe {
+    fn default() -> Self {
+        Self {
+            steps: 1000,
+            batch_size: 8,
+            lr: 5e-4,
+            warmup: 50,
+            mse_warmup: 100,
+            val_every: 100,
+            ckpt_every: 200,
+        }
+    }
+}
+
+/// One arm: a trained policy (or another arm's, with `from`) and its evaluation.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Arm {
+    /// Directory name under `OUT/arms/` (letters, digits, `_`, `-`).
+    pub name: String,
+    /// Refinement rounds K the arm trains with.
+    pub k: usize,
+    /// Training seed (also the policy's plan-noise seed at evaluation).
+    #[serde(default)]
+    pub seed: u64,
+    /// Action-chunk length H (default: the preset's, 8).
+    #[serde(default)]
+    pub horizon: Option<usize>,
+    /// `future` (default) or `future_and_visual`.
+    #[serde(default)]
+    pub refine_memory: Option<String>,
+    /// `imagined` (default), `shuffled` or `zeros`.
+    #[serde(default)]
+    pub future_control: Option<String>,
+    /// Evaluate this other arm's checkpoint instead of training one (with `eval_k`).
+    #[serde(default)]
+    pub from: Option<String>,
+    /// K at evaluation (default: the trained K).
+    #[serde(default)]
+    pub eval_k: Option<usize>,
+    /// The arm its paired difference is taken against (default: the K = 0 arm of the same
+    /// seed and horizon, trained with the default memory and future).
+    #[serde(default)]
+    pub compare: Option<String>,
+}
+
+impl Arm {
+    /// K the policy runs with at evaluation.
+    pub fn eval_rounds(&self) -> usize {
+        self.eval_k.unwrap_or(self.k)
+    }
+
+    pub fn horizon_or(&self, preset: usize) -> usize {
+        self.horizon.unwrap_or(preset)
+    }
+
+    fn memory(&self) -> &str {
+        self.refine_memory.as_deref().unwrap_or("future")
+    }
+
+    fn control(&self) -> &str {
+        self.future_control.as_deref().unwrap_or("imagined")
+    }
+
+    /// Trained with the paper's RefineNet memory and the real imagined future.
+    pub fn is_method(&self) -> bool {
+        self.memory() == "future" && self.control() == "imagined"
+    }
+
+    /// What the arm measures, seed left out: arms with the same variant pool across seeds.
+    pub fn variant(&self, preset_horizon: usize) -> String {
+        let mut v = format!("K={}", self.k);
+        if let Some(e) = self.eval_k.filter(|&e| e != self.k) {
+            v = format!("K={} (eval K={e})", self.k);
+        }
+        if self.horizon_or(preset_horizon) != preset_horizon {
+            v.push_str(&format!(", H={}", self.horizon_or(preset_horizon)));
+        }
+        if self.control() != "imagined" {
+            v.push_str(&format!(", {} future", self.control()));
+        }
+        if self.memory() != "future" {
+            v.push_str(", memory [s_k, z_vis]");
+        }
+        v
+    }
+}
+
+/// A whole study: shared data, world model, recipe and evaluation, and its arms.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StudyConfig {
+    /// The policy's demonstrations (LeRobot v3).
+    pub dataset: PathBuf,
+    /// The frozen world model every arm trains against.
+    pub world_model: PathBuf,
+    #[serde(default = "default_preset")]
+    pub preset: String,
+    #[serde(default)]
+    pub recipe: Recipe,
+    /// Meta-World tasks (comma separated).
+    pub tasks: String,
+    /// Episodes per task per arm.
+    #[serde(default = "default_episodes")]
+    pub episodes: usize,
+    /// Seed of the episode list: the same for every arm, so evaluations pair.
+    #[serde(default = "default_sim_seed")]
+    pub sim_seed: u64,
+    /// Arms run at once (each a single-threaded process).
+    #[serde(default = "default_jobs")]
+    pub jobs: usize,
+    /// Rounds `pearl bench` times at batch 1 on the first K = 4 method arm's checkpoint.
+    #[serde(default = "default_bench_k")]
+    pub bench_k: Vec<usize>,
+    pub arms: Vec<Arm>,
+}
+
+fn default_preset() -> String {
+    "small".into()
+}
+fn default_episodes() -> usize {
+    10
+}
+fn default_sim_seed() -> u64 {
+    1000
+}
+fn default_jobs() -> usize {
+    2
+}
+fn default_bench_k() -> Vec<usize> {
+    vec![0, 1, 2, 4]
+}
+
+impl StudyConfig {
+    pub fn load(path: &Path) -> anyhow::Result<Self> {
+        let text = std::fs::read_to_string(path)
+            .with_context(|| format!("reading study config {}", path.display()))?;
+        let cfg: Self = serde_json::from_str(&text)
+            .with_context(|| format!("parsing study config {}", path.display()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The preset's action-chunk length (arms without `horizon` train with it).
+    pub fn preset_horizon(&self) -> anyhow::Result<usize> {
+        Ok(pearl_model::PearlConfig::preset(&self.preset)?
+            .action_head
+            .horizon)
+    }
+
+    pub fn arm(&self, name: &str) -> Option<&Arm> {
+        self.arms.iter().find(|a| a.name == name)
+    }
+
+    /// The arm whose checkpoint `arm` evaluates (itself unless `from`).
+    pub fn trained_arm<'a>(&'a self, arm: &'a Arm) -> &'a Arm {
+        arm.from.as_deref().and_then(|f| self.arm(f)).unwrap_or(arm)
+    }
+
+    /// The arm `arm` is compared with: its `compare`, else the K = 0 method arm of the same
+    /// seed and horizon (none for that arm itself).
+    pub fn reference(&self, arm: &Arm, preset_horizon: usize) -> Option<&Arm> {
+        if let Some(c) = &arm.compare {
+            return self.arm(c);
+        }
+        let h = arm.horizon_or(preset_horizon);
+        self.arms.iter().find(|r| {
+            r.name != arm.name
+                && r.k == 0
+                && r.from.is_none()
+                && r.is_method()
+                && r.seed == arm.seed
+                && r.horizon_or(preset_horizon) == h
+        })
+    }
+
+    pub fn validate(&self) -> anyhow::Result<()> {
+        if self.arms.is_empty() {
+            anyhow::bail!("the study has no arms");
+        }
+        if self.jobs == 0 || self.episodes == 0 || self.recipe.steps == 0 {
+            anyhow::bail!("jobs, episodes and recipe.steps must be at least 1");
+        }
+        let mut seen = HashSet::new();
+        for a in &self.arms {
+            if a.name.is_empty()
+                || !a
+                    .name
+                    .chars()
+                    .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+            {
+                anyhow::bail!(
+                    "arm name `{}`: use letters, digits, `_` and `-` only",
+                    a.name
+                );
+            }
+            if !seen.insert(a.name.as_str()) {
+                anyhow::bail!("two arms are named `{}`", a.name);
+            }
+            if let Some(m) = &a.refine_memory {
+                pearl_model::refine::RefineMemory::parse(m)
+                    .with_context(|| format!("arm `{}`", a.name))?;
+            }
+            if let Some(c) = &a.future_control {
+                pearl_model::refine::FutureControl::parse(c)
+                    .with_context(|| format!("arm `{}`", a.name))?;
+            }
+            if a.horizon == Some(0) {
+                anyhow::bail!("arm `{}`: horizon must be at least 1", a.name);
+            }
+        }
+        for a in &self.arms {
+            for (field, other) in [("from", &a.from), ("compare", &a.compare)] {
+                if let Some(o) = other {
+                    let Some(src) = self.arm(o) else {
+                        anyhow::bail!("arm `{}`: {field} `{o}` is not an arm of the study", a.name);
+                    };
+                    if field == "from" && src.from.is_some() {
+                        anyhow::bail!(
+                            "arm `{}`: from `{o}`, which itself evaluates another arm",
+                            a.name
+                        );
+                    }
+                }
+            }
+            if let Some(src) = a.from.as_deref().and_then(|f| self.arm(f)) {
+                let same = src.k == a.k
+                    && src.seed == a.seed
+                    && src.horizon == a.horizon
+                    && src.refine_memory == a.refine_memory
+                    && src.future_control == a.future_control;
+                if !same {
+                    anyhow::bail!(
+                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control differ from that arm's",
+                        a.name,
+                        src.name
+                    );
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn study(arms: serde_json::Value) -> anyhow::Result<StudyConfig> {
+        let cfg: StudyConfig = serde_json::from_value(serde_json::json!({
+            "dataset": "d", "world_model": "w", "tasks": "reach-v3", "arms": arms
+        }))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    #[test]
+    fn variants_pool_seeds_and_references_pair_within_a_seed() -> anyhow::Result<()> {
+        let s = study(serde_json::json!([
+            {"name": "k0_s0", "k": 0},
+            {"name": "k4_s0", "k": 4},
+            {"name": "k0_s1", "k": 0, "seed": 1},
+            {"name": "k4_s1", "k": 4, "seed": 1},
+            {"name": "k4_zeros", "k": 4, "future_control": "zeros"},
+            {"name": "k4_h20", "k": 4, "horizon": 20},
+            {"name": "k4_eval0", "k": 4, "from": "k4_s0", "eval_k": 0}
+        ]))?;
+        let v = |n: &str| s.arm(n).unwrap().variant(8);
+        assert_eq!(v("k4_s0"), v("k4_s1"));
+        assert_eq!(v("k4_zeros"), "K=4, zeros future");
+        assert_eq!(v("k4_h20"), "K=4, H=20");
+        assert_eq!(v("k4_eval0"), "K=4 (eval K=0)");
+        let r = |n: &str| s.reference(s.arm(n).unwrap(), 8).map(|a| a.name.clone());
+        assert_eq!(r("k4_s1").as_deref(), Some("k0_s1"));
+        assert_eq!(r("k4_zeros").as_deref(), Some("k0_s0"));
+        assert_eq!(r("k4_h20"), None, "no K = 0 arm at H = 20");
+        assert_eq!(r("k0_s0"), None);
+        assert_eq!(s.trained_arm(s.arm("k4_eval0").unwrap()).name, "k4_s0");
+        Ok(())
+    }
+
+    #[test]
+    fn bad_studies_are_refused_with_the_reason() {
+        let err = |arms| study(arms).unwrap_err().to_string();
+        assert!(err(serde_json::json!([])).contains("no arms"));
+        assert!(err(serde_json::json!([{"name": "a/b", "k": 0}])).contains("letters"));
+        assert!(
+            err(serde_json::json!([{"name": "a", "k": 0}, {"name": "a", "k": 1}]))
+                .contains("two arms")
+        );
+        assert!(format!(
+            "{:#}",
+            study(serde_json::json!([{"name": "a", "k": 4, "future_control": "noise"}]))
+                .unwrap_err()
+        )
+        .contains("unknown future control"));
+        assert!(err(serde_json::json!([{"name": "a", "k": 4, "from": "b"}])).contains("not an arm"));
+        assert!(err(serde_json::json!([
+            {"name": "a", "k": 4}, {"name": "b", "k": 2, "from": "a"}
+        ]))
+        .contains("differ"));
+    }
+}

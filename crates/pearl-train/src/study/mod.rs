@@ -1,0 +1,112 @@
+//! `pearl study`: the paper's ablations at small scale (Tables 3, 4, 5 and 8) as one resumable
+//! command. Every arm trains from the same world model, data, recipe and seed list
+//! ([`config`]), is evaluated on the same simulator episodes ([`run`]), and the results are
+//! pooled, paired and drawn ([`report`], [`stats`], [`plot`]).
+
+pub mod config;
+pub mod plot;
+pub mod report;
+pub mod run;
+pub mod stats;
+
+use std::path::{Path, PathBuf};
+
+pub use config::{Arm, Recipe, StudyConfig};
+pub use report::{LatencyRow, StudyReport};
+
+use crate::bench::{query_latencies, BenchSpec};
+
+/// What a finished (or interrupted) study wrote.
+pub struct StudyOutputs {
+    pub json: PathBuf,
+    pub markdown: PathBuf,
+    pub plot: PathBuf,
+    pub report: StudyReport,
+}
+
+/// Latency per K at batch 1 on the first trained K = 4 method arm's checkpoint (cached in
+/// `OUT/latency.json`; `None` before that arm is trained).
+fn latency(out: &Path, study: &StudyConfig, iters: usize) -> anyhow::Result<Vec<LatencyRow>> {
+    let cache = out.join("latency.json");
+    if let Ok(text) = std::fs::read_to_string(&cache) {
+        if let Ok(rows) = serde_json::from_str(&text) {
+            return Ok(rows);
+        }
+    }
+    let Some(arm) = study
+        .arms
+        .iter()
+        .find(|a| a.k == 4 && a.from.is_none() && a.is_method() && a.horizon.is_none())
+    else {
+        return Ok(vec![]);
+    };
+    let paths = run::arm_paths(out, study, arm);
+    if !run::trained(study, &paths) || study.bench_k.is_empty() {
+        return Ok(vec![]);
+    }
+    let spec = BenchSpec {
+        preset: study.preset.clone(),
+        checkpoint: Some(paths.sft.clone()),
+        ks: study.bench_k.clone(),
+        horizons: vec![],
+        batches: vec![1],
+        iters,
+        device: candle_core::Device::Cpu,
+    };
+    let mut rows = vec![];
+    query_latencies(&spec, |r| {
+        rows.push(LatencyRow {
+            k: r.k,
+            horizon: r.horizon,
+            median_ms: r.median_ms,
+            p90_ms: r.p90_ms,
+            world_model_pct: r.share.world_model,
+        })
+    })?;
+    std::fs::write(&cache, serde_json::to_string_pretty(&rows)?)?;
+    Ok(rows)
+}
+
+/// Write `study.json`, `study.md` and `study.png` from what `out` holds now.
+pub fn write_report(
+    out: &Path,
+    study: &StudyConfig,
+    bench_iters: usize,
+) -> anyhow::Result<StudyOutputs> {
+    let lat = latency(out, study, bench_iters)?;
+    let report = report::collect(out, study, lat)?;
+    let json = out.join("study.json");
+    let markdown = out.join("study.md");
+    let png = out.join("study.png");
+    std::fs::write(&json, serde_json::to_string_pretty(&report)?)?;
+    std::fs::write(&markdown, report.markdown())?;
+    if !report.variants.is_empty() {
+        plot::plot(&report, &png)?;
+    }
+    Ok(StudyOutputs {
+        json,
+        markdown,
+        plot: png,
+        report,
+    })
+}
+
+/// Run every arm not done yet with the `pearl` binary `exe`, then write the report (also when
+/// some arms failed: the error comes after the report).
+pub fn run(
+    exe: &Path,
+    config: &Path,
+    out: &Path,
+    bench_iters: usize,
+) -> anyhow::Result<StudyOutputs> {
+    let study = StudyConfig::load(config)?;
+    std::fs::create_dir_all(out)?;
+    std::fs::write(
+        out.join("study_config.json"),
+        serde_json::to_string_pretty(&study)?,
+    )?;
+    let arms = run::run_arms(exe, out, &study);
+    let outputs = write_report(out, &study, bench_iters)?;
+    arms?;
+    Ok(outputs)
+}
