@@ -34,7 +34,12 @@ fn cuda() -> Option<Device> {
             Some(dev)
         }
         Err(e) => {
-            eprintln!("skipped: no CUDA device ({e})");
+            // The first line only: candle appends a backtrace when RUST_BACKTRACE is set.
+            let why = e.to_string();
+            eprintln!(
+                "skipped: no CUDA device ({})",
+                why.lines().next().unwrap_or("")
+            );
             None
         }
     }

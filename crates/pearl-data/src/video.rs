@@ -11,9 +11,57 @@ pub fn ffmpeg_bin() -> String {
     std::env::var("PEARL_FFMPEG").unwrap_or_else(|_| "ffmpeg".into())
 }
 
+/// The ffprobe binary (override with `PEARL_FFPROBE`; else the `ffprobe` beside
+/// `PEARL_FFMPEG` when that is a path, else `ffprobe`).
+pub fn ffprobe_bin() -> String {
+    if let Ok(p) = std::env::var("PEARL_FFPROBE") {
+        return p;
+    }
+    let ff = ffmpeg_bin();
+    let path = Path::new(&ff);
+    match (path.parent(), path.file_name().and_then(|n| n.to_str())) {
+        (Some(dir), Some(name)) if !dir.as_os_str().is_empty() && name.contains("ffmpeg") => dir
+            .join(name.replace("ffmpeg", "ffprobe"))
+            .to_string_lossy()
+            .into_owned(),
+        _ => "ffprobe".into(),
+    }
+}
+
+/// `(width, height)` of the first video stream of `path`, or `None` when ffprobe cannot be
+/// run (the decoded length is checked instead).
+pub fn probe_frame_size(path: &Path) -> Result<Option<(usize, usize)>> {
+    let out = match Command::new(ffprobe_bin())
+        .args(["-v", "error", "-select_streams", "v:0"])
+        .args(["-show_entries", "stream=width,height", "-of", "csv=p=0:s=x"])
+        .arg(path)
+        .stdin(Stdio::null())
+        .output()
+    {
+        Ok(o) => o,
+        Err(_) => return Ok(None),
+    };
+    let text = String::from_utf8_lossy(&out.stdout);
+    let parsed = text.trim().lines().next().and_then(|l| {
+        let (w, h) = l.trim().trim_end_matches('x').split_once('x')?;
+        Some((w.parse().ok()?, h.parse().ok()?))
+    });
+    match parsed {
+        Some(wh) if out.status.success() => Ok(Some(wh)),
+        _ => bail!(
+            "cannot read the frame size of video {}: {}",
+            path.display(),
+            String::from_utf8_lossy(&out.stderr).trim()
+        ),
+    }
+}
+
 /// Decode `n_frames` RGB frames of `width x height` starting at `from_timestamp` (seconds).
 /// Returns `n_frames * height * width * 3` bytes (HWC, frame-major). The seek point is moved
 /// back half a frame so that rounding in the stored timestamps never skips the first frame.
+///
+/// `width x height` is what the dataset declares (`meta/info.json`); a video whose frames
+/// have another size is an error naming both (frames are never rescaled to fit).
 pub fn decode_frames(
     path: &Path,
     from_timestamp: f64,
@@ -25,6 +73,18 @@ pub fn decode_frames(
     if !path.is_file() {
         bail!("video file {} does not exist", path.display());
     }
+    let size_error = |vw: usize, vh: usize| {
+        anyhow::anyhow!(
+            "video {} has {vw}x{vh} (width x height) frames but the dataset (meta/info.json) \
+             declares {width}x{height}",
+            path.display()
+        )
+    };
+    if let Some((vw, vh)) = probe_frame_size(path)? {
+        if (vw, vh) != (width, height) {
+            return Err(size_error(vw, vh));
+        }
+    }
     let seek = (from_timestamp - 0.5 / fps.max(1) as f64).max(0.0);
     let out = Command::new(ffmpeg_bin())
         .args(["-nostdin", "-v", "error", "-ss"])
@@ -32,7 +92,6 @@ pub fn decode_frames(
         .arg("-i")
         .arg(path)
         .args(["-frames:v", &n_frames.to_string()])
-        .args(["-vf", &format!("scale={width}:{height}")])
         .args(["-f", "rawvideo", "-pix_fmt", "rgb24", "-"])
         .stdin(Stdio::null())
         .output()
@@ -51,7 +110,16 @@ pub fn decode_frames(
         );
     }
     let frame = width * height * 3;
-    let got = out.stdout.len() / frame.max(1);
+    if frame == 0 || !out.stdout.len().is_multiple_of(frame) {
+        // Only reached without ffprobe: the frames are not `width x height`.
+        bail!(
+            "video {} decoded to {} bytes, not a whole number of {width}x{height} RGB frames: \
+             its frame size differs from what the dataset (meta/info.json) declares",
+            path.display(),
+            out.stdout.len()
+        );
+    }
+    let got = out.stdout.len() / frame;
     if got < n_frames {
         bail!(
             "video {} holds {got} frames from t={from_timestamp:.4}s, the episode needs {n_frames}",
@@ -180,4 +248,56 @@ pub fn encode_frames(
         bail!("ffmpeg failed to encode {}: {}", path.display(), err.trim());
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn have_ffmpeg() -> bool {
+        Command::new(ffmpeg_bin())
+            .arg("-version")
+            .stdout(Stdio::null())
+            .stderr(Stdio::null())
+            .status()
+            .is_ok_and(|s| s.success())
+    }
+
+    #[test]
+    fn a_frame_size_other_than_declared_is_an_error() {
+        if !have_ffmpeg() {
+            eprintln!("skipped: no ffmpeg");
+            return;
+        }
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("v.mp4");
+        let (w, h, n) = (32, 24, 3);
+        let frames: Vec<u8> = (0..n * w * h * 3).map(|i| (i % 251) as u8).collect();
+        let enc = VideoEncoder {
+            codec: "mpeg4".into(),
+            preset: None,
+            ..VideoEncoder::default()
+        };
+        encode_frames(&path, &frames, w, h, 10, &enc).unwrap();
+        assert_eq!(
+            decode_frames(&path, 0.0, 10, n, w, h).unwrap().len(),
+            n * w * h * 3
+        );
+        for (dw, dh) in [(64, 48), (24, 32), (32, 25)] {
+            let e = decode_frames(&path, 0.0, 10, n, dw, dh)
+                .unwrap_err()
+                .to_string();
+            assert!(
+                e.contains("32x24") && e.contains(&format!("{dw}x{dh}")) && e.contains("info.json"),
+                "{e}"
+            );
+        }
+        // Without ffprobe the decoded length catches it.
+        std::env::set_var("PEARL_FFPROBE", dir.path().join("no-such-ffprobe"));
+        let e = decode_frames(&path, 0.0, 10, n, 64, 48)
+            .unwrap_err()
+            .to_string();
+        std::env::remove_var("PEARL_FFPROBE");
+        assert!(e.contains("info.json"), "{e}");
+    }
 }

@@ -16,11 +16,12 @@ pub enum Activation {
 }
 
 impl Activation {
-    /// All variants record a backward pass in candle.
+    /// All variants record a backward pass. GELUs use the fused CPU kernels of
+    /// [`crate::fused::gelu`] for f32/f64 (candle's ops otherwise).
     pub fn apply(&self, x: &Tensor) -> Result<Tensor> {
         match self {
-            Activation::Gelu => x.gelu_erf(),
-            Activation::GeluTanh => x.gelu(),
+            Activation::Gelu => crate::fused::gelu_erf(x),
+            Activation::GeluTanh => crate::fused::gelu_tanh(x),
             Activation::Silu => x.silu(),
             Activation::Relu => x.relu(),
         }

@@ -7,14 +7,20 @@ use candle_nn::VarBuilder;
 use crate::linear::Linear;
 
 /// `x * (1 + scale) + shift`, with `shift`/`scale` of shape (B, D) broadcast over tokens.
+/// Fused CPU kernel for f32/f64 ([`crate::fused::modulate`]), composite otherwise.
 pub fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
-    let scale = (scale.unsqueeze(1)? + 1.0)?;
-    x.broadcast_mul(&scale)?.broadcast_add(&shift.unsqueeze(1)?)
+    crate::fused::modulate(x, shift, scale)
 }
 
 /// `gate * y` with `gate` of shape (B, D) broadcast over tokens.
+/// Fused CPU kernel for f32/f64 ([`crate::fused::gate_mul`]), composite otherwise.
 pub fn gated(y: &Tensor, gate: &Tensor) -> Result<Tensor> {
-    y.broadcast_mul(&gate.unsqueeze(1)?)
+    crate::fused::gate_mul(y, gate)
+}
+
+/// Gated residual `x + gate * y` (same broadcast as [`gated`]) in one fused op.
+pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
+    crate::fused::gated_residual(x, y, gate)
 }
 
 /// `adaLN_modulation = Sequential(SiLU, Linear(cond_dim, chunks * dim))`; weight names

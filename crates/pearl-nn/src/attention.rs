@@ -15,17 +15,17 @@ pub fn scaled_dot_product(
     train: bool,
 ) -> Result<Tensor> {
     let dh = q.dim(D::Minus1)?;
-    let q = (q.contiguous()? * (1.0 / (dh as f64).sqrt()))?;
+    let scale = 1.0 / (dh as f64).sqrt();
+    if train {
+        // Differentiable: fused CPU kernel (f32/f64) or the composite expression.
+        return crate::fused::attention(q, k, v, mask, scale);
+    }
+    let q = (q.contiguous()? * scale)?;
     let mut att = q.matmul(&k.contiguous()?.transpose(2, 3)?.contiguous()?)?;
     if let Some(m) = mask {
         att = att.broadcast_add(&m.to_dtype(att.dtype())?)?;
     }
-    let att = if train {
-        candle_nn::ops::softmax(&att, D::Minus1)?
-    } else {
-        candle_nn::ops::softmax_last_dim(&att)?
-    };
-    att.matmul(&v.contiguous()?)
+    candle_nn::ops::softmax_last_dim(&att)?.matmul(&v.contiguous()?)
 }
 
 /// `(B, T, H*Dh) -> (B, H, T, Dh)`.

@@ -1,7 +1,10 @@
-//! LayerNorm / RMSNorm: differentiable composite path for training, fused kernels for inference.
+//! LayerNorm / RMSNorm. Training: differentiable fused CPU kernels ([`crate::fused`], f32/f64)
+//! with the composite expression as fallback; inference: candle's fused kernels.
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 use candle_nn::{Init, VarBuilder};
+
+use crate::fused;
 
 /// LayerNorm over the last dimension; weight names `weight`, `bias`.
 #[derive(Clone, Debug)]
@@ -37,20 +40,11 @@ impl LayerNorm {
                 }
             }
         }
-        let x32 = upcast(x)?;
-        let mean = x32.mean_keepdim(D::Minus1)?;
-        let xc = x32.broadcast_sub(&mean)?;
-        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
-        let mut y = xc
-            .broadcast_div(&(var + self.eps)?.sqrt()?)?
-            .to_dtype(x.dtype())?;
-        if let Some(w) = &self.weight {
-            y = y.broadcast_mul(w)?;
+        // Differentiable: the fused CPU kernel (f32/f64) or the composite expression.
+        match (&self.weight, &self.bias) {
+            (None, None) => fused::layer_norm_no_affine(x, self.eps),
+            (w, b) => fused::layer_norm(x, w.as_ref(), b.as_ref(), self.eps),
         }
-        if let Some(b) = &self.bias {
-            y = y.broadcast_add(b)?;
-        }
-        Ok(y)
     }
 }
 
@@ -73,20 +67,8 @@ impl RmsNorm {
         if !train && x.is_contiguous() {
             return candle_nn::ops::rms_norm(x, &self.weight, self.eps as f32);
         }
-        let x32 = upcast(x)?;
-        let ms = x32.sqr()?.mean_keepdim(D::Minus1)?;
-        let y = x32
-            .broadcast_div(&(ms + self.eps)?.sqrt()?)?
-            .to_dtype(x.dtype())?;
-        y.broadcast_mul(&self.weight)
-    }
-}
-
-/// Half-precision inputs are normalised in f32; f32/f64 stay as they are.
-fn upcast(x: &Tensor) -> Result<Tensor> {
-    match x.dtype() {
-        candle_core::DType::BF16 | candle_core::DType::F16 => x.to_dtype(candle_core::DType::F32),
-        _ => Ok(x.clone()),
+        // Differentiable: the fused CPU kernel (f32/f64) or the composite expression.
+        fused::rms_norm(x, &self.weight, self.eps)
     }
 }
 

@@ -194,4 +194,26 @@ impl PolicyRunner for Policy {
     fn infer_batch(&self, batch: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>> {
         self.act_batch(batch)
     }
+
+    /// The prompt's token ids as the preprocessor builds them (template and BOS included).
+    fn prompt_tokens(&self, prompt: &str) -> anyhow::Result<usize> {
+        Ok(self.pre.tokenizer().encode(prompt)?.len())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn prompt_tokens_counts_the_tokenizer_ids() {
+        let cfg = PearlConfig::preset("small").unwrap();
+        let p = Policy::random_init(cfg, 0, &Device::Cpu).unwrap();
+        let short = "push the puck to the goal";
+        let ids = p.preprocessor().tokenizer().encode(short).unwrap();
+        assert_eq!(PolicyRunner::prompt_tokens(&p, short).unwrap(), ids.len());
+        // Out-of-vocabulary words are a token each: a 4 KB prompt is far over the default cap.
+        let long = ["zzz"; 1000].join(" ");
+        assert!(PolicyRunner::prompt_tokens(&p, &long).unwrap() > 1000);
+    }
 }

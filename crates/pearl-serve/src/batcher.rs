@@ -1,7 +1,13 @@
 //! Cross-client batching: one task collects requests for up to `batch_wait` after the first
 //! one arrives (or until `max_batch`), runs one `infer_batch` on a blocking thread, and
 //! answers each request. While a batch runs, new requests queue and form the next batch.
+//!
+//! A batch holds requests of one prompt-length bucket ([`prompt_bucket`]) only: the oldest
+//! waiting request picks the bucket, requests of other buckets wait (in arrival order) for a
+//! later batch. So a long prompt never pads the short ones of a batch to its length, and no
+//! request is overtaken forever (the oldest one always goes next).
 
+use std::collections::VecDeque;
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
@@ -26,8 +32,20 @@ pub struct JobOutput {
     pub batch_size: usize,
 }
 
+/// Prompts of up to this many tokens share the first bucket (every ordinary instruction).
+pub const BUCKET_BASE_TOKENS: usize = 64;
+
+/// The batching bucket of a prompt of `tokens` tokens: 0 up to [`BUCKET_BASE_TOKENS`], then one
+/// bucket per doubling (65-128: 1, 129-256: 2, ...). Within a bucket a prompt is padded to at
+/// most twice its length (or to `BUCKET_BASE_TOKENS`).
+pub fn prompt_bucket(tokens: usize) -> u32 {
+    let q = tokens.max(1).div_ceil(BUCKET_BASE_TOKENS);
+    usize::BITS - (q - 1).leading_zeros()
+}
+
 struct Job {
     input: PolicyInput,
+    bucket: u32,
     enqueued: Instant,
     reply: oneshot::Sender<Result<JobOutput, ServeError>>,
 }
@@ -74,6 +92,16 @@ pub struct StatsSnapshot {
     pub ws_active: u64,
     /// TCP connections accepted so far.
     pub http_connections: u64,
+    /// Idle connections closed to make room for new ones (at `max_connections` /
+    /// `max_connections_per_peer`).
+    #[serde(default)]
+    pub idle_evictions: u64,
+    /// Reads refused because `max_buffered_bytes` was reached (each closes a connection).
+    #[serde(default)]
+    pub buffer_refusals: u64,
+    /// Bytes read from clients and not yet answered, now.
+    #[serde(default)]
+    pub buffered_bytes: u64,
 }
 
 impl Stats {
@@ -100,6 +128,9 @@ impl Stats {
             ws_connections: l(&self.ws_connections),
             ws_active: l(&self.ws_active),
             http_connections: l(&self.http_connections),
+            idle_evictions: 0,
+            buffer_refusals: 0,
+            buffered_bytes: 0,
         }
     }
 }
@@ -130,15 +161,21 @@ impl Batcher {
             stats.clone(),
             batch_wait,
             max_batch.max(1),
+            queue.max(1),
         ));
         Self { tx, stats }
     }
 
-    /// Queues one request and waits for its actions.
-    pub async fn submit(&self, input: PolicyInput) -> Result<JobOutput, ServeError> {
+    /// Queues one request whose prompt is `prompt_tokens` long and waits for its actions.
+    pub async fn submit(
+        &self,
+        input: PolicyInput,
+        prompt_tokens: usize,
+    ) -> Result<JobOutput, ServeError> {
         let (reply, rx) = oneshot::channel();
         let job = Job {
             input,
+            bucket: prompt_bucket(prompt_tokens),
             enqueued: Instant::now(),
             reply,
         };
@@ -162,34 +199,56 @@ async fn run(
     stats: Arc<Stats>,
     batch_wait: Duration,
     max_batch: usize,
+    queue: usize,
 ) {
-    while let Some(first) = rx.recv().await {
-        let mut jobs = vec![first];
-        let deadline = tokio::time::Instant::now() + batch_wait;
-        while jobs.len() < max_batch {
-            // Take whatever is already queued without waiting, then wait until the deadline,
-            // unless every client that could still send is already in the batch (a websocket
-            // has at most one request outstanding): a lone client pays no batching delay.
-            match rx.try_recv() {
-                Ok(j) => {
-                    jobs.push(j);
-                    continue;
-                }
-                Err(mpsc::error::TryRecvError::Disconnected) => break,
-                Err(mpsc::error::TryRecvError::Empty) => {}
-            }
-            let could_send = stats.ws_active.load(Ordering::Relaxed)
-                + stats.http_inflight.load(Ordering::Relaxed);
-            if jobs.len() as u64 >= could_send {
-                break;
-            }
-            match tokio::time::timeout_at(deadline, rx.recv()).await {
-                Ok(Some(j)) => jobs.push(j),
-                Ok(None) | Err(_) => break,
+    // Requests taken off the channel but left out of a batch (another bucket), oldest first.
+    let mut pending: VecDeque<Job> = VecDeque::new();
+    loop {
+        // Requests whose client went away are dropped before the forward.
+        pending.retain(|j| !j.reply.is_closed());
+        if pending.is_empty() {
+            match rx.recv().await {
+                Some(j) => pending.push_back(j),
+                None => break,
             }
         }
-        // Requests whose client went away are dropped before the forward.
-        jobs.retain(|j| !j.reply.is_closed());
+        // The oldest request picks the bucket; its wait started when it was queued.
+        let bucket = pending[0].bucket;
+        let deadline = tokio::time::Instant::from_std(pending[0].enqueued + batch_wait);
+        let mut same = pending.iter().filter(|j| j.bucket == bucket).count();
+        // Held back requests count against the queue bound too.
+        while same < max_batch && pending.len() < queue {
+            // Take whatever is already queued without waiting, then wait until the deadline,
+            // unless every client that could still send is already waiting (a websocket has at
+            // most one request outstanding): a lone client pays no batching delay.
+            let j = match rx.try_recv() {
+                Ok(j) => j,
+                Err(mpsc::error::TryRecvError::Disconnected) => break,
+                Err(mpsc::error::TryRecvError::Empty) => {
+                    let could_send = stats.ws_active.load(Ordering::Relaxed)
+                        + stats.http_inflight.load(Ordering::Relaxed);
+                    if pending.len() as u64 >= could_send {
+                        break;
+                    }
+                    match tokio::time::timeout_at(deadline, rx.recv()).await {
+                        Ok(Some(j)) => j,
+                        Ok(None) | Err(_) => break,
+                    }
+                }
+            };
+            same += usize::from(j.bucket == bucket);
+            pending.push_back(j);
+        }
+        let mut jobs = Vec::with_capacity(same.min(max_batch));
+        let mut rest = VecDeque::with_capacity(pending.len());
+        for j in pending.drain(..) {
+            if j.bucket == bucket && jobs.len() < max_batch && !j.reply.is_closed() {
+                jobs.push(j);
+            } else {
+                rest.push_back(j);
+            }
+        }
+        pending = rest;
         if jobs.is_empty() {
             continue;
         }

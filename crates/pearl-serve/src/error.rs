@@ -8,6 +8,7 @@ pub const CLOSE_NORMAL: u16 = 1000;
 pub const CLOSE_GOING_AWAY: u16 = 1001;
 pub const CLOSE_TOO_BIG: u16 = 1009;
 pub const CLOSE_INTERNAL: u16 = 1011;
+pub const CLOSE_TRY_AGAIN_LATER: u16 = 1013;
 
 /// The client's request is malformed; the message is sent back verbatim.
 #[derive(Clone, Debug, Error, PartialEq, Eq)]
@@ -62,7 +63,8 @@ pub enum ServeError {
     /// `POST /act` without a JSON content type (HTTP 415).
     #[error("unsupported media type: {0}")]
     UnsupportedMediaType(String),
-    /// The batcher queue is full (HTTP 503).
+    /// The batcher queue is full, or the server-wide `max_buffered_bytes` is reached (HTTP
+    /// 503, close 1013).
     #[error("server busy: {0}")]
     Busy(String),
     /// The policy failed or panicked (HTTP 500).
@@ -88,6 +90,7 @@ impl ServeError {
     pub fn ws_close_code(&self) -> u16 {
         match self {
             ServeError::TooLarge(_) => CLOSE_TOO_BIG,
+            ServeError::Busy(_) => CLOSE_TRY_AGAIN_LATER,
             _ => CLOSE_INTERNAL,
         }
     }
@@ -121,7 +124,7 @@ mod tests {
                 true,
             ),
             (ServeError::Websocket("x".into()), 500, 1011, false),
-            (ServeError::Busy("x".into()), 503, 1011, false),
+            (ServeError::Busy("x".into()), 503, 1013, false),
             (ServeError::Policy("x".into()), 500, 1011, false),
             (ServeError::ShuttingDown, 503, 1011, false),
         ];

@@ -5,11 +5,13 @@
 //! * `POST /act` — OpenVLA-OFT's `json_numpy` HTTP endpoint.
 //! * `GET /healthz`, `GET /stats`, `GET /metadata`.
 //!
-//! Requests from all clients are batched into one [`PolicyRunner::infer_batch`] call; the
-//! proprio history is kept per websocket connection / HTTP `session_id`. See
+//! Requests from all clients are batched into one [`PolicyRunner::infer_batch`] call (requests
+//! of similar prompt length together); the proprio history is kept per websocket connection /
+//! HTTP `session_id` (a `POST /act` without one is stateless). See
 //! `docs/serving.md` for the protocols, keys and limits.
 
 pub mod batcher;
+mod conn;
 pub mod error;
 pub mod msgpack;
 pub mod obs;
@@ -24,7 +26,8 @@ pub use error::{BadRequest, MsgpackError, ServeError};
 pub use server::{bind, serve, serve_blocking, serve_with_shutdown, spawn, ServerHandle};
 pub use types::{ImageU8, Observation, PolicyInput, PolicyRunner, ServerMetadata};
 
-/// Connections beyond `max_connections` that still get `/healthz` answered.
+/// Connections beyond `max_connections` that still get `/healthz` answered (when no idle
+/// connection can be closed to make room).
 pub const HEALTHZ_SLOTS: usize = 4;
 
 /// Server limits and batching knobs.
@@ -48,17 +51,30 @@ pub struct ServerConfig {
     pub max_queue: usize,
     /// Largest accepted image side before the server resizes to `image_size`.
     pub max_image_side: usize,
-    /// Concurrent connections, websockets included. Beyond it a few extra connections
-    /// ([`HEALTHZ_SLOTS`]) are served `/healthz` only (everything else 503); more are closed on
-    /// accept.
+    /// Concurrent connections, websockets included. At the limit a new connection closes the
+    /// oldest idle one (no request being handled, not a websocket: e.g. a socket that never
+    /// sent a request head, or keep-alive between requests), so idle and slow sockets cannot
+    /// lock clients out. When all are busy a few extra connections ([`HEALTHZ_SLOTS`]) are
+    /// served `/healthz` only (everything else 503); more are closed on accept.
     pub max_connections: usize,
-    /// Concurrent connections from one peer IP address; more are closed on accept.
+    /// Concurrent connections from one peer IP address. At the limit a new one closes that
+    /// peer's oldest idle connection; when all of them are busy it is closed on accept.
     pub max_connections_per_peer: usize,
     /// HTTP `session_id` histories kept (least recently used ones are forgotten).
     pub max_sessions: usize,
     /// openpi behaviour: after an error text frame, close the websocket with 1011. With
     /// `false` the connection keeps serving (its history is kept).
     pub ws_close_on_error: bool,
+    /// Longest accepted prompt in tokens ([`PolicyRunner::prompt_tokens`]); longer ones are
+    /// refused as bad requests (HTTP 400, error frame). A prompt's tokens are what it costs in
+    /// the forward, and batches are formed of prompts of similar length (see
+    /// [`batcher::prompt_bucket`]) so that a long prompt does not pad short ones.
+    pub max_prompt_tokens: usize,
+    /// Bytes read from clients and not yet answered, summed over all connections (partial
+    /// websocket frames, request heads and bodies, messages being served). A read that would
+    /// go beyond it closes that connection (a websocket gets an error text frame and close
+    /// 1013 first; an HTTP body read is answered 503). At least `max_request_bytes`.
+    pub max_buffered_bytes: usize,
     /// How long shutdown waits for open connections to finish.
     pub shutdown_grace: Duration,
     /// When set, every endpoint but `/healthz` requires this token: `Authorization: Bearer
@@ -84,6 +100,8 @@ impl Default for ServerConfig {
             max_connections: 256,
             max_connections_per_peer: 64,
             max_sessions: 1024,
+            max_prompt_tokens: 256,
+            max_buffered_bytes: 64 << 20,
             ws_close_on_error: true,
             shutdown_grace: Duration::from_secs(5),
             auth_token: None,
@@ -118,6 +136,16 @@ impl ServerConfig {
         );
         anyhow::ensure!(self.max_sessions >= 1, "max_sessions must be >= 1");
         anyhow::ensure!(
+            self.max_prompt_tokens >= 1,
+            "max_prompt_tokens must be >= 1"
+        );
+        anyhow::ensure!(
+            self.max_buffered_bytes >= self.max_request_bytes,
+            "max_buffered_bytes ({}) must be >= max_request_bytes ({})",
+            self.max_buffered_bytes,
+            self.max_request_bytes
+        );
+        anyhow::ensure!(
             self.auth_token.as_ref().is_none_or(|t| !t.is_empty()),
             "auth_token must not be empty"
         );
@@ -147,6 +175,14 @@ mod tests {
             },
             ServerConfig {
                 max_queue: 0,
+                ..Default::default()
+            },
+            ServerConfig {
+                max_prompt_tokens: 0,
+                ..Default::default()
+            },
+            ServerConfig {
+                max_buffered_bytes: 1 << 20,
                 ..Default::default()
             },
         ] {

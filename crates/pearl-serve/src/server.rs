@@ -2,7 +2,7 @@
 
 use std::collections::HashMap;
 use std::future::Future;
-use std::net::{IpAddr, SocketAddr};
+use std::net::SocketAddr;
 use std::sync::atomic::Ordering;
 use std::sync::{Arc, Mutex};
 use std::time::Instant;
@@ -19,16 +19,17 @@ use hyper_util::rt::{TokioIo, TokioTimer};
 use hyper_util::service::TowerToHyperService;
 use serde::Serialize;
 use tokio::net::TcpListener;
-use tokio::sync::{mpsc, oneshot, watch, OwnedSemaphorePermit, Semaphore};
+use tokio::sync::{mpsc, oneshot, watch};
 use tracing::Instrument as _;
 
 use crate::batcher::{Batcher, JobOutput, Stats};
+use crate::conn::{ByteBudget, ConnBytes, ConnSlot, Conns, Metered};
 use crate::error::{BadRequest, ServeError, CLOSE_GOING_AWAY, CLOSE_NORMAL};
 use crate::msgpack::{self, DecodeLimits, Value};
 use crate::obs::{self, History, ParseLimits};
 use crate::types::{PolicyRunner, ServerMetadata};
 use crate::wire::{self, Field};
-use crate::{ServerConfig, HEALTHZ_SLOTS};
+use crate::ServerConfig;
 
 struct Sessions {
     map: HashMap<String, (History, u64)>,
@@ -37,11 +38,16 @@ struct Sessions {
 
 struct AppState {
     meta: ServerMetadata,
+    /// For [`PolicyRunner::prompt_tokens`] on the request path (the batcher runs the forward).
+    runner: Arc<dyn PolicyRunner>,
     cfg: ServerConfig,
     batcher: Batcher,
     stats: Arc<Stats>,
     sessions: Mutex<Sessions>,
     metadata_frame: Bytes,
+    /// Open connections (limits, closing idle ones for room) and buffered bytes.
+    conns: Arc<Conns>,
+    budget: Arc<ByteBudget>,
     shutdown: watch::Receiver<bool>,
     /// Held by every connection / session task (through the state); shutdown waits until
     /// all clones are gone.
@@ -53,6 +59,31 @@ impl AppState {
         ParseLimits {
             max_image_side: self.cfg.max_image_side,
         }
+    }
+
+    /// `GET /stats`: the batcher's counters and the connection ones.
+    fn snapshot(&self) -> crate::StatsSnapshot {
+        let mut s = self.stats.snapshot();
+        s.idle_evictions = self.conns.evictions.load(Ordering::Relaxed);
+        s.buffer_refusals = self.budget.refusals.load(Ordering::Relaxed);
+        s.buffered_bytes = self.budget.used() as u64;
+        s
+    }
+
+    /// The prompt's token count, refused beyond `max_prompt_tokens`.
+    fn prompt_tokens(&self, prompt: &str) -> Result<usize, BadRequest> {
+        let n = self
+            .runner
+            .prompt_tokens(prompt)
+            .map_err(|e| BadRequest::new(format!("cannot tokenise the prompt: {e:#}")))?;
+        let max = self.cfg.max_prompt_tokens;
+        if n > max {
+            return Err(BadRequest::new(format!(
+                "prompt is {n} tokens long, this server accepts at most {max} \
+                 (--max-prompt-tokens)"
+            )));
+        }
+        Ok(n)
     }
 
     /// Runs `f` on the history of HTTP session `id`.
@@ -88,7 +119,7 @@ impl Sessions {
 }
 
 /// The metadata frame: the [`ServerMetadata`] fields plus `observation_keys`,
-/// `max_request_bytes`, `max_batch` and `protocol`, as a str-keyed map.
+/// `max_request_bytes`, `max_batch`, `max_prompt_tokens` and `protocol`, as a str-keyed map.
 #[derive(Serialize)]
 struct MetadataFrame<'a> {
     #[serde(flatten)]
@@ -96,6 +127,7 @@ struct MetadataFrame<'a> {
     observation_keys: Vec<String>,
     max_request_bytes: usize,
     max_batch: usize,
+    max_prompt_tokens: usize,
     protocol: &'static str,
 }
 
@@ -105,6 +137,7 @@ fn metadata_frame(meta: &ServerMetadata, cfg: &ServerConfig) -> anyhow::Result<V
         observation_keys: meta.observation_keys(),
         max_request_bytes: cfg.max_request_bytes,
         max_batch: cfg.max_batch,
+        max_prompt_tokens: cfg.max_prompt_tokens,
         protocol: "openpi-websocket",
     })?)
 }
@@ -175,8 +208,9 @@ async fn ws_request(
         return Ok(ack(what));
     }
     let req = obs::parse_request(&map, &st.meta, st.limits())?;
+    let tokens = st.prompt_tokens(&req.obs.prompt)?;
     let input = obs::to_input(req, hist);
-    let out = st.batcher.submit(input).await?;
+    let out = st.batcher.submit(input, tokens).await?;
     let server_ms = t0.elapsed().as_secs_f64() * 1000.0;
     Ok(encode_reply(
         &out,
@@ -200,18 +234,21 @@ async fn close(socket: &mut WebSocket, code: u16, reason: &str) {
         .await;
 }
 
-async fn ws_session(mut socket: WebSocket, st: Arc<AppState>) {
+async fn ws_session(mut socket: WebSocket, st: Arc<AppState>, bytes: Option<Arc<ConnBytes>>) {
     st.stats.ws_connections.fetch_add(1, Ordering::Relaxed);
     let _active = WsActive::new(&st.stats);
     tracing::debug!("websocket opened");
-    let why = ws_loop(&mut socket, &st).await;
+    let why = ws_loop(&mut socket, &st, bytes.as_deref()).await;
     tracing::debug!(reason = why, "websocket closed");
 }
 
-/// Why the server stopped reading a transport error: the message was too large, or another
-/// websocket failure.
+/// Why the server stopped reading a transport error: the message was too large, the
+/// server-wide buffer limit was reached, or another websocket failure.
 fn transport_error(e: axum::Error, max_request_bytes: usize) -> ServeError {
     let e = e.into_inner();
+    if let Some(full) = crate::conn::buffer_full(&*e) {
+        return ServeError::Busy(full.to_string());
+    }
     match e.downcast_ref::<tungstenite::Error>() {
         Some(tungstenite::Error::Capacity(c)) => ServeError::TooLarge(format!(
             "messages are limited to {max_request_bytes} bytes ({c})"
@@ -232,8 +269,14 @@ fn count_error(st: &AppState, e: &ServeError) {
     }
 }
 
-/// Serves one websocket until it ends; returns why.
-async fn ws_loop(socket: &mut WebSocket, st: &AppState) -> &'static str {
+/// Serves one websocket until it ends; returns why. `bytes` (the connection's share of
+/// `max_buffered_bytes`) is released after each served message.
+async fn ws_loop(socket: &mut WebSocket, st: &AppState, bytes: Option<&ConnBytes>) -> &'static str {
+    let release = || {
+        if let Some(b) = bytes {
+            b.release();
+        }
+    };
     if socket
         .send(Message::Binary(st.metadata_frame.clone()))
         .await
@@ -241,6 +284,8 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) -> &'static str {
     {
         return "client gone before the metadata frame";
     }
+    // The handshake is answered.
+    release();
     let mut hist = History::new(st.meta.history);
     let mut shutdown = st.shutdown.clone();
     let mut prev_total_ms = None;
@@ -259,7 +304,8 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) -> &'static str {
             }
             Ok(None) => return "client gone",
             Ok(Some(Err(e))) => {
-                // Oversized frames/messages and protocol violations land here.
+                // Oversized frames/messages, protocol violations and reads beyond
+                // `max_buffered_bytes` land here.
                 let e = transport_error(e, st.cfg.max_request_bytes);
                 count_error(st, &e);
                 let _ = socket.send(Message::Text(e.to_string().into())).await;
@@ -279,9 +325,13 @@ async fn ws_loop(socket: &mut WebSocket, st: &AppState) -> &'static str {
             Message::Text(_) => Err(ServeError::Bad(BadRequest::new(
                 "expected a binary msgpack frame, got a text frame".to_string(),
             ))),
+            // Not a release point: tungstenite answers pings while a fragmented message may
+            // still be buffered.
             Message::Ping(_) | Message::Pong(_) => continue,
             Message::Close(_) => return "closed by the client",
         };
+        // The message is decoded (or refused); what it buffered is answered below.
+        release();
         match result {
             Ok(reply) => {
                 if socket.send(Message::Binary(reply.into())).await.is_err() {
@@ -323,12 +373,21 @@ async fn ws_route(
             // The session task runs in the connection's span (peer address), and holds the
             // connection's slot in the limits until it ends.
             let span = tracing::Span::current();
+            let slot = slot.map(|s| s.0);
+            // A websocket is never closed to make room, and its bytes are released per
+            // message.
+            let busy = slot.as_ref().map(|s| s.info.busy());
+            let bytes = slot.as_ref().map(|s| s.bytes.clone());
+            if let Some(b) = &bytes {
+                b.release_explicitly();
+            }
             ws.max_message_size(max)
                 .max_frame_size(max)
                 .on_upgrade(move |socket| {
                     async move {
                         let _slot = slot;
-                        ws_session(socket, st).await
+                        let _busy = busy;
+                        ws_session(socket, st, bytes).await
                     }
                     .instrument(span)
                 })
@@ -378,6 +437,9 @@ async fn read_body(st: &AppState, req: Request<Body>) -> Result<Bytes, ServeErro
             "timed out reading the request body".to_string(),
         ))),
         Ok(Err(e)) => {
+            if let Some(full) = crate::conn::buffer_full(&e) {
+                return Err(ServeError::Busy(full.to_string()));
+            }
             let mut src: Option<&(dyn std::error::Error + 'static)> = Some(&e);
             while let Some(s) = src {
                 if s.is::<http_body_util::LengthLimitError>() {
@@ -467,9 +529,14 @@ async fn act(st: &AppState, req: Request<Body>) -> Result<Response, ServeError> 
     };
     let map = as_map(wire::from_json(json)?)?;
     let req = obs::parse_request(&map, &st.meta, st.limits())?;
-    let sid = req.session_id.clone().unwrap_or_default();
-    let input = st.with_session(&sid, |h| obs::to_input(req, h));
-    let out = st.batcher.submit(input).await?;
+    let tokens = st.prompt_tokens(&req.obs.prompt)?;
+    // A request without `session_id` is stateless: its history is its own state (or the
+    // explicit history it sent), so anonymous clients cannot advance each other's window.
+    let input = match req.session_id.clone() {
+        Some(sid) => st.with_session(&sid, |h| obs::to_input(req, h)),
+        None => obs::to_input(req, &mut History::new(st.meta.history)),
+    };
+    let out = st.batcher.submit(input, tokens).await?;
     let a = st.meta.action_dim;
     let list: Vec<serde_json::Value> = out
         .actions
@@ -496,7 +563,7 @@ fn router(st: Arc<AppState>) -> Router {
         .route("/act", post(act_route))
         .route(
             "/stats",
-            get(|State(st): State<Arc<AppState>>| async move { axum::Json(st.stats.snapshot()) }),
+            get(|State(st): State<Arc<AppState>>| async move { axum::Json(st.snapshot()) }),
         )
         .route(
             "/metadata",
@@ -508,6 +575,17 @@ fn router(st: Arc<AppState>) -> Router {
         .route("/healthz", get(|| async { "OK\n" }))
         .fallback(|| async { json_error(StatusCode::NOT_FOUND, "no such endpoint") })
         .with_state(st)
+        .layer(axum::middleware::from_fn(mark_busy))
+}
+
+/// Marks the connection busy while a request is handled: it is not closed to make room.
+async fn mark_busy(
+    slot: Option<axum::Extension<Arc<ConnSlot>>>,
+    req: Request<Body>,
+    next: axum::middleware::Next,
+) -> Response {
+    let _busy = slot.as_ref().map(|s| s.0.info.busy());
+    next.run(req).await
 }
 
 /// Compares without an early exit on the first differing byte.
@@ -670,7 +748,7 @@ where
     meta.validate()?;
     let stats = Arc::new(Stats::default());
     let batcher = Batcher::spawn(
-        runner,
+        runner.clone(),
         meta.clone(),
         stats.clone(),
         cfg.batch_wait,
@@ -682,6 +760,7 @@ where
     let st = Arc::new(AppState {
         metadata_frame: metadata_frame(&meta, &cfg)?.into(),
         meta,
+        runner,
         cfg: cfg.clone(),
         batcher,
         stats: stats.clone(),
@@ -689,14 +768,15 @@ where
             map: HashMap::new(),
             clock: 0,
         }),
+        conns: Arc::new(Conns::default()),
+        budget: ByteBudget::new(cfg.max_buffered_bytes),
         shutdown: sd_rx.clone(),
         _alive: alive_tx,
     });
     let app = router(st.clone());
+    let conns = st.conns.clone();
+    let budget = st.budget.clone();
     drop(st);
-    let permits = Arc::new(Semaphore::new(cfg.max_connections));
-    let healthz_permits = Arc::new(Semaphore::new(HEALTHZ_SLOTS));
-    let peers: Peers = Arc::new(Mutex::new(HashMap::new()));
     let healthz_only = Router::new()
         .route("/healthz", get(|| async { "OK\n" }))
         .fallback(|| async {
@@ -726,12 +806,14 @@ where
                 }
             },
         };
-        let Some((slot, full)) = take_slot(&cfg, &permits, &healthz_permits, &peers, peer) else {
+        let Some(slot) = conns.admit(&cfg, &budget, peer) else {
             continue;
         };
+        let full = slot.healthz_only();
         let slot = Arc::new(slot);
         stats.http_connections.fetch_add(1, Ordering::Relaxed);
         let _ = stream.set_nodelay(true);
+        let stream = Metered::new(stream, slot.bytes.clone());
         // The slot travels with each request so that a websocket keeps it until it ends.
         let router = if full { &healthz_only } else { &app };
         let svc = TowerToHyperService::new(tower_layer::Layer::layer(
@@ -744,6 +826,7 @@ where
         let span = tracing::debug_span!("conn", %peer);
         tokio::spawn(
             async move {
+                let info = slot.info.clone();
                 let _slot = slot;
                 tracing::debug!("connection opened");
                 let mut b = hyper::server::conn::http1::Builder::new();
@@ -758,6 +841,11 @@ where
                 tokio::pin!(conn);
                 let r = tokio::select! {
                     r = conn.as_mut() => r,
+                    // Idle, and its place is needed by a new connection: closed (dropped).
+                    _ = info.evict.notified() => {
+                        tracing::debug!("idle connection closed to make room");
+                        Ok(())
+                    }
                     _ = stopped(&mut sd) => {
                         conn.as_mut().graceful_shutdown();
                         tokio::time::timeout(grace, conn).await.unwrap_or(Ok(()))
@@ -775,81 +863,6 @@ where
     drop(app);
     let _ = tokio::time::timeout(cfg.shutdown_grace, alive_rx.recv()).await;
     Ok(())
-}
-
-type Peers = Arc<Mutex<HashMap<IpAddr, usize>>>;
-
-/// One accepted connection's place in the limits: freed when the connection, and the
-/// websocket it became if any, ends.
-struct ConnSlot {
-    _permit: OwnedSemaphorePermit,
-    peers: Peers,
-    ip: IpAddr,
-}
-
-impl Drop for ConnSlot {
-    fn drop(&mut self) {
-        let mut p = self.peers.lock().unwrap_or_else(|p| p.into_inner());
-        if let Some(n) = p.get_mut(&self.ip) {
-            *n -= 1;
-            if *n == 0 {
-                p.remove(&self.ip);
-            }
-        }
-    }
-}
-
-/// A slot for a new connection from `peer` (and whether it is one of the `/healthz`-only
-/// slots beyond `max_connections`), or `None` (logged) when it is to be closed.
-fn take_slot(
-    cfg: &ServerConfig,
-    permits: &Arc<Semaphore>,
-    healthz_permits: &Arc<Semaphore>,
-    peers: &Peers,
-    peer: SocketAddr,
-) -> Option<(ConnSlot, bool)> {
-    let ip = peer.ip();
-    let mut p = peers.lock().unwrap_or_else(|p| p.into_inner());
-    let n = p.get(&ip).copied().unwrap_or(0);
-    if n >= cfg.max_connections_per_peer {
-        tracing::warn!(
-            %peer,
-            "per-peer connection limit {} reached, dropping a connection",
-            cfg.max_connections_per_peer
-        );
-        return None;
-    }
-    let (permit, full) = match permits.clone().try_acquire_owned() {
-        Ok(x) => (x, false),
-        Err(_) => match healthz_permits.clone().try_acquire_owned() {
-            Ok(x) => {
-                tracing::warn!(
-                    %peer,
-                    "connection limit {} reached, serving /healthz only",
-                    cfg.max_connections
-                );
-                (x, true)
-            }
-            Err(_) => {
-                tracing::warn!(
-                    %peer,
-                    "connection limit {} reached, dropping a connection",
-                    cfg.max_connections
-                );
-                return None;
-            }
-        },
-    };
-    p.insert(ip, n + 1);
-    drop(p);
-    Some((
-        ConnSlot {
-            _permit: permit,
-            peers: peers.clone(),
-            ip,
-        },
-        full,
-    ))
 }
 
 /// A server running on a background task (handy for tests and for embedding).
@@ -917,12 +930,13 @@ mod tests {
         let Value::Map(m) = msgpack::decode(&b, DecodeLimits::default()).unwrap() else {
             panic!("not a map")
         };
-        assert_eq!(m.len(), 12);
+        assert_eq!(m.len(), 13);
         assert!(m.iter().all(|(k, _)| matches!(k, Value::String(_))));
         let get = |k: &str| &m.iter().find(|(x, _)| x.as_str() == Some(k)).unwrap().1;
         assert_eq!(get("image_size").as_u64(), Some(224));
         assert_eq!(get("model").as_str(), Some("m"));
         assert_eq!(get("protocol").as_str(), Some("openpi-websocket"));
+        assert_eq!(get("max_prompt_tokens").as_u64(), Some(256));
         assert_eq!(get("observation_keys").as_array().map(|a| a.len()), Some(4));
     }
 }

@@ -147,4 +147,17 @@ pub trait PolicyRunner: Send + Sync + 'static {
     /// Runs on a blocking thread; a panic here is caught and reported to the clients of
     /// that batch as an error.
     fn infer_batch(&self, batch: &[PolicyInput]) -> anyhow::Result<Vec<Vec<Vec<f32>>>>;
+
+    /// The number of tokens the policy reads for `prompt` (the prompt template included): what
+    /// a request costs in the forward, and how long it pads the other prompts of its batch.
+    /// The server refuses prompts over `ServerConfig::max_prompt_tokens` with it and batches
+    /// requests of similar counts together. Called on the request path, so it should be cheap
+    /// (prompts are at most [`crate::obs::MAX_PROMPT_BYTES`] long).
+    ///
+    /// The default, for runners without a tokenizer, is an estimate: one token per 4 bytes
+    /// (rounded up), about what BPE tokenizers average on English. `pearl_runtime::Policy`
+    /// counts with its tokenizer.
+    fn prompt_tokens(&self, prompt: &str) -> anyhow::Result<usize> {
+        Ok(prompt.len().div_ceil(4))
+    }
 }

@@ -78,15 +78,23 @@ async fn act_sessions_keep_history() {
             (0..P).map(|t| a[t][1]).collect::<Vec<f32>>()
         }
     };
-    assert_eq!(call(1.0, None, false).await, [1.0; 4]);
-    assert_eq!(call(2.0, None, false).await, [1.0, 1.0, 1.0, 2.0]);
+    assert_eq!(call(1.0, Some("robot-a"), false).await, [1.0; 4]);
+    assert_eq!(
+        call(2.0, Some("robot-a"), false).await,
+        [1.0, 1.0, 1.0, 2.0]
+    );
     assert_eq!(call(5.0, Some("robot-b"), false).await, [5.0; 4]);
-    assert_eq!(call(3.0, None, false).await, [1.0, 1.0, 2.0, 3.0]);
+    assert_eq!(
+        call(3.0, Some("robot-a"), false).await,
+        [1.0, 1.0, 2.0, 3.0]
+    );
     assert_eq!(
         call(6.0, Some("robot-b"), false).await,
         [5.0, 5.0, 5.0, 6.0]
     );
-    assert_eq!(call(9.0, None, true).await, [9.0; 4]);
+    assert_eq!(call(9.0, Some("robot-a"), true).await, [9.0; 4]);
+    // Without a session id a request is stateless (see tests/hardening.rs).
+    assert_eq!(call(7.0, None, false).await, [7.0; 4]);
     srv.shutdown().await.unwrap();
 }
 

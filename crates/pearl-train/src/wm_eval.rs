@@ -287,14 +287,14 @@ pub fn run(r: &WmEvalRun) -> anyhow::Result<WmEvalReport> {
     );
     sa.seed = r.eval.seed;
     // setup() writes the statistics / tokenizer it derives; they are not needed afterwards.
+    // Without --out they go to a private temporary directory (unique, 0700), removed after.
+    let scratch = tempfile::tempdir()?;
     let artifacts = match &r.out {
         Some(o) => o.join("artifacts"),
-        None => std::env::temp_dir().join(format!("pearl-wm-eval-{}", std::process::id())),
+        None => scratch.path().to_path_buf(),
     };
     let data = crate::stages::data::setup(&sa, &artifacts)?;
-    if r.out.is_none() {
-        let _ = std::fs::remove_dir_all(&artifacts);
-    }
+    drop(scratch);
     let policy = match &r.policy {
         Some(p) => {
             let dir = pearl_model::checkpoint::resolve_dir(p);

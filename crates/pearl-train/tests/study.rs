@@ -7,22 +7,28 @@ use std::path::{Path, PathBuf};
 use pearl_train::study::{self, StudyConfig};
 
 /// `train` writes a checkpoint at `--steps`; `eval` writes a driver's results JSON where
-/// episode e of every task succeeds when (e + K) % 3 == 0; `--horizon 99` fails.
+/// episode e of every task succeeds when (e + K) % 3 == 0; `--horizon 99` fails, and so does
+/// `--resume` of a directory without a checkpoint (as `pearl train` does).
 const FAKE_PEARL: &str = r#"#!/usr/bin/env bash
 set -eu
 echo "$*" >> "$(dirname "$0")/calls.log"
-cmd=$1; shift
+all="$*"; cmd=$1; shift
 out=""; steps=0; k=0; episodes=0; tasks=""; horizon=8
 while [ $# -gt 0 ]; do
   case "$1" in
     --out) out=$2; shift;; --steps) steps=$2; shift;; --k) k=$2; shift;;
     --episodes) episodes=$2; shift;; --tasks) tasks=$2; shift;; --horizon) horizon=$2; shift;;
+    --resume) [ -f "$2/checkpoint/trainer_state.json" ] || { echo "cannot resume $2" >&2; exit 4; }; shift;;
   esac
   shift
 done
 if [ "$horizon" = 99 ]; then echo "bad horizon" >&2; exit 3; fi
 mkdir -p "$out"
-if [ "$cmd" = train ]; then
+if [ "$cmd" = rl-score ]; then
+  case "$all" in *"k4_rl/rl --dataset"*) echo '{"rewards": [0.5, 0.7, 0.4]}';; *) echo '{"rewards": [0.4, 0.6, 0.4]}';; esac
+  exit 0
+fi
+if [ "$cmd" = train ] || [ "$cmd" = rl ]; then
   mkdir -p "$out/checkpoint"
   echo "{\"step\": $steps, \"total_steps\": $steps}" > "$out/checkpoint/trainer_state.json"
   echo "{\"step\": $steps, \"val_loss\": 0.5, \"plan_to_anchor\": [1.0, 3.0]}" > "$out/metrics.jsonl"
@@ -71,7 +77,9 @@ fn trains_evaluates_pairs_and_resumes() -> anyhow::Result<()> {
     let (dir, exe, cfg) = setup(serde_json::json!([
         {"name": "k0", "k": 0},
         {"name": "k4", "k": 4, "future_control": "zeros"},
-        {"name": "k4_at_k2", "k": 4, "future_control": "zeros", "from": "k4", "eval_k": 2}
+        {"name": "k4_at_k2", "k": 4, "future_control": "zeros", "from": "k4", "eval_k": 2},
+        {"name": "k4_rl", "k": 4, "future_control": "zeros", "from": "k4",
+         "rl": {"scorer": "learned:r", "steps": 3, "batch_size": 2}}
     ]))?;
     let out = dir.path().join("study");
     let o = study::run(&exe, &cfg, &out, 1)?;
@@ -83,9 +91,18 @@ fn trains_evaluates_pairs_and_resumes() -> anyhow::Result<()> {
     );
     assert_eq!(
         c.iter().filter(|l| l.starts_with("eval")).count(),
-        3,
+        4,
         "{c:#?}"
     );
+    // CRG-PRL starts from the source arm's SFT checkpoint; the RL checkpoint is evaluated and
+    // both are scored.
+    assert!(c
+        .iter()
+        .any(|l| l.starts_with("rl ") && l.contains("arms/k4/sft") && l.contains("--steps 3")));
+    assert!(c
+        .iter()
+        .any(|l| l.starts_with("eval") && l.contains("arms/k4_rl/rl")));
+    assert_eq!(c.iter().filter(|l| l.starts_with("rl-score")).count(), 2);
     assert!(c
         .iter()
         .any(|l| l.starts_with("train") && l.contains("--future-control zeros")));
@@ -103,15 +120,78 @@ fn trains_evaluates_pairs_and_resumes() -> anyhow::Result<()> {
     assert_eq!((p.diff.a_only, p.diff.b_only), (4, 4));
     assert_eq!(arm("k4_at_k2").eval_k, 2);
     assert_eq!(arm("k0").train.as_ref().unwrap().plan_to_anchor, Some(2.0));
+    assert_eq!(arm("k4_rl").paired.as_ref().unwrap().against, "k4");
+    let s = arm("k4_rl").rl_score.as_ref().unwrap_or_else(|| {
+        panic!(
+            "no rl-score: {:?}",
+            std::fs::read_to_string(out.join("arms/k4_rl/rl_score.json"))
+        )
+    });
+    // d = [0.1, 0.1, 0]: mean 0.0667, sample sd 0.0577, se 0.0333.
+    assert!((s.diff - 0.2 / 3.0).abs() < 1e-9 && (s.se - 0.1 / 3.0).abs() < 1e-9);
+    assert_eq!((s.samples, s.rl_higher), (3, 2));
+    let n = calls(dir.path()).len();
     assert!(o.markdown.exists() && o.json.exists() && o.plot.exists());
     // Everything done: a rerun runs nothing; a lost evaluation is redone alone.
     study::run(&exe, &cfg, &out, 1)?;
-    assert_eq!(calls(dir.path()).len(), 5);
+    assert_eq!(calls(dir.path()).len(), n);
     std::fs::remove_file(out.join("arms/k4_at_k2/eval/eval_metaworld.json"))?;
     study::run(&exe, &cfg, &out, 1)?;
     let c = calls(dir.path());
-    assert_eq!(c.len(), 6);
-    assert!(c[5].starts_with("eval") && c[5].contains("--k 2"));
+    assert_eq!(c.len(), n + 1);
+    assert!(c[n].starts_with("eval") && c[n].contains("--k 2"));
+    Ok(())
+}
+
+#[test]
+fn a_checkpoint_part_way_is_resumed() -> anyhow::Result<()> {
+    let (dir, exe, cfg) = setup(serde_json::json!([{"name": "k0", "k": 0}]))?;
+    let out = dir.path().join("study");
+    let ckpt = out.join("arms/k0/sft/checkpoint");
+    std::fs::create_dir_all(&ckpt)?;
+    std::fs::write(
+        ckpt.join("trainer_state.json"),
+        r#"{"step": 2, "total_steps": 5}"#,
+    )?;
+    study::run(&exe, &cfg, &out, 1)?;
+    let c = calls(dir.path());
+    assert!(
+        c[0].starts_with("train") && c[0].contains("--resume"),
+        "{c:#?}"
+    );
+    Ok(())
+}
+
+#[test]
+fn an_arm_another_live_process_holds_is_left_alone() -> anyhow::Result<()> {
+    let (dir, exe, cfg) = setup(serde_json::json!([{"name": "a", "k": 0}, {"name": "b", "k": 0}]))?;
+    let out = dir.path().join("study");
+    // A live process (this test's parent) holds `b`; a dead pid's lock on `a` is stale.
+    let lock = |arm: &str, pid: u32| -> anyhow::Result<()> {
+        std::fs::create_dir_all(out.join("arms").join(arm))?;
+        Ok(std::fs::write(
+            out.join("arms").join(arm).join(".lock"),
+            pid.to_string(),
+        )?)
+    };
+    lock("a", u32::MAX - 1)?;
+    let parent = std::os::unix::process::parent_id();
+    lock("b", parent)?;
+    let study = StudyConfig::load(&cfg)?;
+    let handle = std::thread::spawn({
+        let (exe, out, study) = (exe.clone(), out.clone(), study.clone());
+        move || study::run::run_arms(&exe, &out, &study)
+    });
+    // `a` runs; `b` waits for its holder.
+    std::thread::sleep(std::time::Duration::from_secs(3));
+    let c = calls(dir.path());
+    assert!(c.iter().all(|l| !l.contains("arms/b/")), "{c:#?}");
+    assert!(c.iter().any(|l| l.contains("arms/a/")), "{c:#?}");
+    assert!(!out.join("arms/a/.lock").exists(), "released after the arm");
+    // The holder lets go: the waiting study takes `b` at its next poll.
+    std::fs::remove_file(out.join("arms/b/.lock"))?;
+    handle.join().expect("study thread")?;
+    assert!(calls(dir.path()).iter().any(|l| l.contains("arms/b/")));
     Ok(())
 }
 

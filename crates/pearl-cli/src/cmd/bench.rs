@@ -58,6 +58,10 @@ fn precision(name: &str) -> anyhow::Result<candle_core::DType> {
 
 pub fn run(a: BenchArgs) -> anyhow::Result<()> {
     let dtype = precision(&a.precision)?;
+    anyhow::ensure!(
+        dtype == candle_core::DType::F32 || a.checkpoint.is_none(),
+        "bench: a checkpoint is timed in f32 only (drop --precision or --checkpoint)"
+    );
     let (json, prec) = (a.json, a.precision.clone());
     let spec = BenchSpec {
         preset: a.preset,

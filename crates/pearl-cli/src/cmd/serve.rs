@@ -84,6 +84,15 @@ pub struct ServeArgs {
     /// Concurrent connections from one IP address.
     #[arg(long, default_value_t = 64)]
     pub max_connections_per_peer: usize,
+    /// Longest accepted prompt in tokens (the policy's tokenizer, template included); longer
+    /// prompts are refused (HTTP 400 / error frame).
+    #[arg(long, default_value_t = 256)]
+    pub max_prompt_tokens: usize,
+    /// Bytes read from clients and not yet answered, over all connections (partial websocket
+    /// frames, request bodies); a read beyond it closes that connection. At least
+    /// --max-request-bytes.
+    #[arg(long, default_value_t = 64 << 20)]
+    pub max_buffered_bytes: usize,
     /// Require this token on every endpoint but `/healthz` (`Authorization: Bearer TOKEN`,
     /// `Authorization: Api-Key TOKEN` or `?token=TOKEN`). Default: env `PEARL_AUTH_TOKEN`.
     #[arg(long)]
@@ -118,6 +127,8 @@ impl ServeArgs {
             header_read_timeout: std::time::Duration::from_secs(self.header_read_timeout_s),
             max_connections: self.max_connections,
             max_connections_per_peer: self.max_connections_per_peer,
+            max_prompt_tokens: self.max_prompt_tokens,
+            max_buffered_bytes: self.max_buffered_bytes,
             auth_token: self
                 .auth_token
                 .clone()

@@ -30,7 +30,7 @@ use crate::progress::TrainProgress;
 
 pub const CHECKPOINT_DIR: &str = "checkpoint";
 const OPTIMIZER_FILE: &str = "optimizer.safetensors";
-const TRAINER_STATE_FILE: &str = "trainer_state.json";
+pub const TRAINER_STATE_FILE: &str = "trainer_state.json";
 
 /// What one step of a stage computes: the loss to minimise and what to log beside it.
 pub struct StepLoss {

@@ -33,6 +33,28 @@ impl Default for Recipe {
     }
 }
 
+/// CRG-PRL (`pearl rl`) on the `from` arm's SFT checkpoint.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RlSpec {
+    /// `learned:RUN_DIR` (a `pearl train-reward` run) or `robometer:http://HOST:PORT`.
+    pub scorer: String,
+    pub steps: u64,
+    /// Task samples per rollout buffer B (default: the paper's 8).
+    #[serde(default)]
+    pub batch_size: Option<usize>,
+    /// `pearl rl --config` JSON (fields of `RlConfig`: m, h_judge, min_group_std, ...).
+    #[serde(default)]
+    pub config: Option<PathBuf>,
+    /// Held-out batches `pearl rl-score` scores for the paired reward difference.
+    #[serde(default = "default_score_batches")]
+    pub score_batches: usize,
+}
+
+fn default_score_batches() -> usize {
+    8
+}
+
 /// One arm: a trained policy (or another arm's, with `from`) and its evaluation.
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -59,6 +81,9 @@ pub struct Arm {
     /// K at evaluation (default: the trained K).
     #[serde(default)]
     pub eval_k: Option<usize>,
+    /// CRG-PRL on the `from` arm's checkpoint; this arm evaluates the RL checkpoint.
+    #[serde(default)]
+    pub rl: Option<RlSpec>,
     /// The arm its paired difference is taken against (default: the K = 0 arm of the same
     /// seed and horizon, trained with the default memory and future).
     #[serde(default)]
@@ -102,6 +127,9 @@ impl Arm {
         }
         if self.memory() != "future" {
             v.push_str(", memory [s_k, z_vis]");
+        }
+        if self.rl.is_some() {
+            v.push_str(" + CRG-PRL");
         }
         v
     }
@@ -178,17 +206,21 @@ impl StudyConfig {
         arm.from.as_deref().and_then(|f| self.arm(f)).unwrap_or(arm)
     }
 
-    /// The arm `arm` is compared with: its `compare`, else the K = 0 method arm of the same
-    /// seed and horizon (none for that arm itself).
+    /// The arm `arm` is compared with: its `compare`; for a CRG-PRL arm the SFT arm it starts
+    /// from; else the K = 0 method arm of the same seed and horizon (none for that arm itself).
     pub fn reference(&self, arm: &Arm, preset_horizon: usize) -> Option<&Arm> {
         if let Some(c) = &arm.compare {
             return self.arm(c);
+        }
+        if arm.rl.is_some() {
+            return arm.from.as_deref().and_then(|f| self.arm(f));
         }
         let h = arm.horizon_or(preset_horizon);
         self.arms.iter().find(|r| {
             r.name != arm.name
                 && r.k == 0
                 && r.from.is_none()
+                && r.rl.is_none()
                 && r.is_method()
                 && r.seed == arm.seed
                 && r.horizon_or(preset_horizon) == h
@@ -226,6 +258,17 @@ impl StudyConfig {
                 pearl_model::refine::FutureControl::parse(c)
                     .with_context(|| format!("arm `{}`", a.name))?;
             }
+            if let Some(rl) = &a.rl {
+                if a.from.is_none() {
+                    anyhow::bail!(
+                        "arm `{}`: a CRG-PRL arm needs `from` (the SFT arm it starts from)",
+                        a.name
+                    );
+                }
+                if rl.steps == 0 {
+                    anyhow::bail!("arm `{}`: rl.steps must be at least 1", a.name);
+                }
+            }
             if a.horizon == Some(0) {
                 anyhow::bail!("arm `{}`: horizon must be at least 1", a.name);
             }
@@ -236,7 +279,7 @@ impl StudyConfig {
                     let Some(src) = self.arm(o) else {
                         anyhow::bail!("arm `{}`: {field} `{o}` is not an arm of the study", a.name);
                     };
-                    if field == "from" && src.from.is_some() {
+                    if field == "from" && (src.from.is_some() || src.rl.is_some()) {
                         anyhow::bail!(
                             "arm `{}`: from `{o}`, which itself evaluates another arm",
                             a.name
@@ -284,7 +327,8 @@ mod tests {
             {"name": "k4_s1", "k": 4, "seed": 1},
             {"name": "k4_zeros", "k": 4, "future_control": "zeros"},
             {"name": "k4_h20", "k": 4, "horizon": 20},
-            {"name": "k4_eval0", "k": 4, "from": "k4_s0", "eval_k": 0}
+            {"name": "k4_eval0", "k": 4, "from": "k4_s0", "eval_k": 0},
+            {"name": "k4_rl", "k": 4, "from": "k4_s0", "rl": {"scorer": "learned:r", "steps": 10}}
         ]))?;
         let v = |n: &str| s.arm(n).unwrap().variant(8);
         assert_eq!(v("k4_s0"), v("k4_s1"));
@@ -296,6 +340,12 @@ mod tests {
         assert_eq!(r("k4_zeros").as_deref(), Some("k0_s0"));
         assert_eq!(r("k4_h20"), None, "no K = 0 arm at H = 20");
         assert_eq!(r("k0_s0"), None);
+        assert_eq!(
+            r("k4_rl").as_deref(),
+            Some("k4_s0"),
+            "CRG-PRL against its SFT start"
+        );
+        assert_eq!(v("k4_rl"), "K=4 + CRG-PRL");
         assert_eq!(s.trained_arm(s.arm("k4_eval0").unwrap()).name, "k4_s0");
         Ok(())
     }
@@ -320,5 +370,9 @@ mod tests {
             {"name": "a", "k": 4}, {"name": "b", "k": 2, "from": "a"}
         ]))
         .contains("differ"));
+        assert!(err(serde_json::json!([
+            {"name": "a", "k": 4, "rl": {"scorer": "learned:r", "steps": 1}}
+        ]))
+        .contains("needs `from`"));
     }
 }

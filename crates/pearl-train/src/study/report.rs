@@ -30,6 +30,48 @@ pub struct Paired {
     pub diff: PairedDiff,
 }
 
+/// `pearl rl-score` of a CRG-PRL arm's checkpoint against its SFT start, over the same
+/// held-out samples and seeds: the scorer's reward of each policy's own final plan.
+#[derive(Clone, Debug, Serialize)]
+pub struct RlScoreDiff {
+    pub samples: usize,
+    pub rl_mean: f64,
+    pub sft_mean: f64,
+    /// Mean of `rl_i - sft_i` and its standard error.
+    pub diff: f64,
+    pub se: f64,
+    /// Samples the RL checkpoint scores higher on.
+    pub rl_higher: usize,
+}
+
+fn rewards(path: &Path) -> Option<Vec<f64>> {
+    let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(path).ok()?).ok()?;
+    v["rewards"]
+        .as_array()?
+        .iter()
+        .map(|x| x.as_f64())
+        .collect()
+}
+
+fn rl_score_diff(rl: &Path, sft: &Path) -> Option<RlScoreDiff> {
+    let (a, b) = (rewards(rl)?, rewards(sft)?);
+    if a.len() != b.len() || a.is_empty() {
+        return None;
+    }
+    let n = a.len() as f64;
+    let d: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x - y).collect();
+    let diff = d.iter().sum::<f64>() / n;
+    let var = d.iter().map(|x| (x - diff).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    Some(RlScoreDiff {
+        samples: a.len(),
+        rl_mean: a.iter().sum::<f64>() / n,
+        sft_mean: b.iter().sum::<f64>() / n,
+        diff,
+        se: (var / n).sqrt(),
+        rl_higher: d.iter().filter(|&&x| x > 0.0).count(),
+    })
+}
+
 #[derive(Clone, Debug, Serialize)]
 pub struct ArmResult {
     pub name: String,
@@ -48,8 +90,11 @@ pub struct ArmResult {
     pub episodes: Vec<bool>,
     pub train: Option<TrainDiagnostics>,
     pub train_s: Option<f64>,
+    /// CRG-PRL wall time (arms with `rl`).
+    pub rl_s: Option<f64>,
     pub eval_s: Option<f64>,
     pub paired: Option<Paired>,
+    pub rl_score: Option<RlScoreDiff>,
 }
 
 /// Arms of one variant pooled over their seeds.
@@ -171,8 +216,13 @@ pub fn collect(
             episodes,
             train: diagnostics(&p.sft),
             train_s: seconds(&trained.timing, "train_s"),
+            rl_s: seconds(&p.timing, "rl_s"),
             eval_s: seconds(&p.timing, "eval_s"),
             paired: None,
+            rl_score: arm
+                .rl
+                .as_ref()
+                .and_then(|_| rl_score_diff(&p.rl_score, &p.rl_score_sft)),
         });
     }
     for i in 0..arms.len() {
@@ -291,6 +341,25 @@ impl StudyReport {
                 minutes(a.train_s),
                 minutes(a.eval_s),
             ));
+        }
+        let rl: Vec<&ArmResult> = self.arms.iter().filter(|a| a.rl_score.is_some()).collect();
+        if !rl.is_empty() {
+            md.push_str("\n## CRG-PRL against its SFT start (`pearl rl-score`, held-out samples, same seeds)\n\n| arm | samples | RL reward | SFT reward | paired diff (SE) | RL higher | RL min |\n|---|---|---|---|---|---|---|\n");
+            for a in rl {
+                let r = a.rl_score.as_ref().expect("filtered");
+                md.push_str(&format!(
+                    "| {} | {} | {:.5} | {:.5} | {:+.2e} ({:.2e}) | {}/{} | {} |\n",
+                    a.name,
+                    r.samples,
+                    r.rl_mean,
+                    r.sft_mean,
+                    r.diff,
+                    r.se,
+                    r.rl_higher,
+                    r.samples,
+                    minutes(a.rl_s)
+                ));
+            }
         }
         let tasks: Vec<&str> = c.tasks.split(',').collect();
         md.push_str(&format!(

@@ -11,17 +11,24 @@ use anyhow::Context;
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde_json::json;
 
-use super::config::{Arm, StudyConfig};
-use crate::stages::runner::{checkpoint_dir, resume_dir};
+use super::config::{Arm, RlSpec, StudyConfig};
+use crate::stages::runner::{resume_dir, TRAINER_STATE_FILE};
 
 /// Where a study writes one arm.
 pub struct ArmPaths {
     pub dir: PathBuf,
     /// The SFT run directory (`from` arms: the source arm's).
     pub sft: PathBuf,
+    /// The CRG-PRL run directory (arms with `rl`).
+    pub rl: PathBuf,
+    /// The checkpoint the arm evaluates: its RL run, else its SFT run.
+    pub policy: PathBuf,
     pub eval: PathBuf,
     pub eval_json: PathBuf,
     pub timing: PathBuf,
+    /// `pearl rl-score` of the RL checkpoint and of the SFT one it started from.
+    pub rl_score: PathBuf,
+    pub rl_score_sft: PathBuf,
 }
 
 pub fn arm_paths(out: &Path, study: &StudyConfig, arm: &Arm) -> ArmPaths {
@@ -30,8 +37,17 @@ pub fn arm_paths(out: &Path, study: &StudyConfig, arm: &Arm) -> ArmPaths {
         .join("arms")
         .join(&study.trained_arm(arm).name)
         .join("sft");
+    let rl = dir.join("rl");
     ArmPaths {
+        policy: if arm.rl.is_some() {
+            rl.clone()
+        } else {
+            sft.clone()
+        },
         sft,
+        rl,
+        rl_score: dir.join("rl_score.json"),
+        rl_score_sft: dir.join("rl_score_sft.json"),
         eval: dir.join("eval"),
         eval_json: dir.join("eval").join("eval_metaworld.json"),
         timing: dir.join("timing.json"),
@@ -39,9 +55,13 @@ pub fn arm_paths(out: &Path, study: &StudyConfig, arm: &Arm) -> ArmPaths {
     }
 }
 
-/// The step a run directory's checkpoint is at (0 without one).
+/// The step a run directory's checkpoint is at (what a resume would continue from; 0 without
+/// one).
 fn checkpoint_step(run: &Path) -> u64 {
-    let state = checkpoint_dir(run).join("trainer_state.json");
+    let Ok(dir) = resume_dir(run) else {
+        return 0;
+    };
+    let state = dir.join(TRAINER_STATE_FILE);
     std::fs::read_to_string(state)
         .ok()
         .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
@@ -49,8 +69,25 @@ fn checkpoint_step(run: &Path) -> u64 {
         .unwrap_or(0)
 }
 
+/// The arm's SFT run (its source's, for `from` arms) has reached the recipe's steps.
 pub fn trained(study: &StudyConfig, paths: &ArmPaths) -> bool {
     checkpoint_step(&paths.sft) >= study.recipe.steps
+}
+
+/// Everything the arm evaluates exists: its SFT run and, with `rl`, its CRG-PRL run.
+pub fn ready_to_evaluate(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> bool {
+    trained(study, paths)
+        && arm
+            .rl
+            .as_ref()
+            .is_none_or(|rl| checkpoint_step(&paths.rl) >= rl.steps)
+}
+
+/// Nothing left to run for this arm.
+pub fn complete(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> bool {
+    ready_to_evaluate(study, arm, paths)
+        && evaluated(study, paths)
+        && (arm.rl.is_none() || paths.rl_score.is_file() && paths.rl_score_sft.is_file())
 }
 
 /// An evaluation is done when its results hold every task's episodes.
@@ -73,12 +110,23 @@ fn record_time(paths: &ArmPaths, key: &str, seconds: f64) -> anyhow::Result<()> 
         .and_then(|t| serde_json::from_str(&t).ok())
         .unwrap_or_else(|| json!({}));
     v[key] = json!(seconds);
-    std::fs::write(&paths.timing, serde_json::to_string_pretty(&v)?)?;
+    pearl_nn::io::write_json_atomic(&paths.timing, &v)?;
     Ok(())
 }
 
 /// Run `pearl ARGS` with its output in `log`; an error names the log.
 fn run_logged(exe: &Path, args: &[String], log: &Path) -> anyhow::Result<()> {
+    run_child(exe, args, log, None)
+}
+
+/// Run `pearl ARGS` with stderr (and stdout, unless `stdout_to`) in `log`; `stdout_to` is
+/// written only when the command succeeds.
+fn run_child(
+    exe: &Path,
+    args: &[String],
+    log: &Path,
+    stdout_to: Option<&Path>,
+) -> anyhow::Result<()> {
     let file = std::fs::OpenOptions::new()
         .create(true)
         .append(true)
@@ -87,21 +135,30 @@ fn run_logged(exe: &Path, args: &[String], log: &Path) -> anyhow::Result<()> {
     let mut cmd = Command::new(exe);
     cmd.args(args)
         .stdin(Stdio::null())
-        .stdout(file.try_clone()?)
+        .stdout(if stdout_to.is_some() {
+            Stdio::piped()
+        } else {
+            file.try_clone()?.into()
+        })
         .stderr(file);
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // Several single-threaded arms use the cores better than one two-threaded one.
         cmd.env("RAYON_NUM_THREADS", "1");
     }
-    let status = cmd
-        .status()
+    let child = cmd
+        .spawn()
         .with_context(|| format!("cannot run {}", exe.display()))?;
-    if !status.success() {
+    let output = child.wait_with_output()?;
+    if !output.status.success() {
         anyhow::bail!(
-            "`pearl {}` failed ({status}); see {}",
+            "`pearl {}` failed ({}); see {}",
             args[0],
+            output.status,
             log.display()
         );
+    }
+    if let Some(path) = stdout_to {
+        pearl_nn::io::write_bytes_atomic(path, &output.stdout)?;
     }
     Ok(())
 }
@@ -146,17 +203,61 @@ fn train_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     opt("--horizon", arm.horizon.map(|h| h.to_string()));
     opt("--refine-memory", arm.refine_memory.clone());
     opt("--future-control", arm.future_control.clone());
-    if resume_dir(&paths.sft).is_ok() {
+    if checkpoint_step(&paths.sft) > 0 {
         opt("--resume", Some(paths.sft.display().to_string()));
     }
     a
+}
+
+fn rl_args(study: &StudyConfig, arm: &Arm, rl: &RlSpec, paths: &ArmPaths) -> Vec<String> {
+    let mut a: Vec<String> = vec![
+        "rl".into(),
+        "--checkpoint".into(),
+        paths.sft.display().to_string(),
+        "--dataset".into(),
+        study.dataset.display().to_string(),
+        "--scorer".into(),
+        rl.scorer.clone(),
+        "--steps".into(),
+        rl.steps.to_string(),
+        "--seed".into(),
+        arm.seed.to_string(),
+        "--out".into(),
+        paths.rl.display().to_string(),
+    ];
+    if let Some(b) = rl.batch_size {
+        a.extend(["--batch-size".into(), b.to_string()]);
+    }
+    if let Some(c) = &rl.config {
+        a.extend(["--config".into(), c.display().to_string()]);
+    }
+    if checkpoint_step(&paths.rl) > 0 {
+        a.extend(["--resume".into(), paths.rl.display().to_string()]);
+    }
+    a
+}
+
+fn rl_score_args(study: &StudyConfig, rl: &RlSpec, checkpoint: &Path, setup: &Path) -> Vec<String> {
+    vec![
+        "rl-score".into(),
+        "--checkpoint".into(),
+        checkpoint.display().to_string(),
+        "--dataset".into(),
+        study.dataset.display().to_string(),
+        "--scorer".into(),
+        rl.scorer.clone(),
+        "--batches".into(),
+        rl.score_batches.to_string(),
+        "--out".into(),
+        setup.display().to_string(),
+    ]
 }
 
 fn eval_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     vec![
         "eval".into(),
         "--checkpoint".into(),
-        paths.sft.display().to_string(),
+        paths.policy.display().to_string(),
         "--sim".into(),
         "metaworld".into(),
         "--tasks".into(),
@@ -176,7 +277,8 @@ fn eval_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     ]
 }
 
-/// Train (unless done or `from`) and evaluate (unless done) one arm.
+/// Train (unless done or `from`), run CRG-PRL (`rl` arms), evaluate and score (unless done)
+/// one arm.
 fn run_arm(exe: &Path, out: &Path, study: &StudyConfig, arm: &Arm) -> anyhow::Result<()> {
     let paths = arm_paths(out, study, arm);
     std::fs::create_dir_all(&paths.dir)?;
@@ -188,6 +290,27 @@ fn run_arm(exe: &Path, out: &Path, study: &StudyConfig, arm: &Arm) -> anyhow::Re
             &paths.dir.join("train.log"),
         )?;
         record_time(&paths, "train_s", t.elapsed().as_secs_f64())?;
+    }
+    if let Some(rl) = &arm.rl {
+        if checkpoint_step(&paths.rl) < rl.steps {
+            let t = Instant::now();
+            run_logged(
+                exe,
+                &rl_args(study, arm, rl, &paths),
+                &paths.dir.join("rl.log"),
+            )?;
+            record_time(&paths, "rl_s", t.elapsed().as_secs_f64())?;
+        }
+        let log = paths.dir.join("rl_score.log");
+        for (ckpt, to) in [
+            (&paths.rl, &paths.rl_score),
+            (&paths.sft, &paths.rl_score_sft),
+        ] {
+            if !to.is_file() {
+                let setup = paths.dir.join("rl_score_setup");
+                run_child(exe, &rl_score_args(study, rl, ckpt, &setup), &log, Some(to))?;
+            }
+        }
     }
     if !evaluated(study, &paths) {
         let t = Instant::now();
@@ -201,24 +324,84 @@ fn run_arm(exe: &Path, out: &Path, study: &StudyConfig, arm: &Arm) -> anyhow::Re
     Ok(())
 }
 
+/// An arm taken by a running study process: `arms/<name>/.lock` holds its pid, so a second
+/// `pearl study` on the same directory leaves the arm alone while that process lives.
+struct ArmLock(PathBuf);
+
+impl ArmLock {
+    fn path(out: &Path, arm: &Arm) -> PathBuf {
+        out.join("arms").join(&arm.name).join(".lock")
+    }
+
+    /// Whether another live process holds the arm (Linux: `/proc/<pid>`; elsewhere a lock
+    /// file is taken as live until removed).
+    fn held_by_other(out: &Path, arm: &Arm) -> bool {
+        let Ok(text) = std::fs::read_to_string(Self::path(out, arm)) else {
+            return false;
+        };
+        match text.trim().parse::<u32>() {
+            Ok(pid) if pid == std::process::id() => false,
+            Ok(pid) if Path::new("/proc").is_dir() => {
+                Path::new("/proc").join(pid.to_string()).exists()
+            }
+            Ok(_) => true,
+            Err(_) => false,
+        }
+    }
+
+    fn take(out: &Path, arm: &Arm) -> anyhow::Result<Option<Self>> {
+        if Self::held_by_other(out, arm) {
+            return Ok(None);
+        }
+        let path = Self::path(out, arm);
+        std::fs::create_dir_all(path.parent().expect("arm directory"))?;
+        // A stale lock (its process is gone) is replaced.
+        let _ = std::fs::remove_file(&path);
+        match std::fs::OpenOptions::new()
+            .write(true)
+            .create_new(true)
+            .open(&path)
+        {
+            Ok(mut f) => {
+                use std::io::Write;
+                write!(f, "{}", std::process::id())?;
+                Ok(Some(Self(path)))
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => Ok(None),
+            Err(e) => Err(e).with_context(|| format!("creating {}", path.display())),
+        }
+    }
+}
+
+impl Drop for ArmLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.0);
+    }
+}
+
 #[derive(Default)]
 struct Queue {
     /// Arm indices not started yet, in study order.
     pending: Vec<usize>,
-    /// Arms finished (successfully or not).
+    /// Arms this process is running.
+    running: Vec<usize>,
+    /// Arms run by this process and finished (successfully or not).
     finished: Vec<usize>,
     failed: Vec<(String, String)>,
 }
 
-/// Run every arm of `study` into `out` with the `pearl` binary `exe`, `study.jobs` at once; an
-/// arm that evaluates another's checkpoint waits for that arm. Failures are collected, not
-/// fatal to the other arms.
+/// Run every arm of `study` into `out` with the `pearl` binary `exe`, `study.jobs` at once. An
+/// arm that evaluates another's checkpoint waits for that arm; an arm another `pearl study`
+/// process holds is left to it (and waited for). Failures are collected, not fatal to the other
+/// arms.
 pub fn run_arms(exe: &Path, out: &Path, study: &StudyConfig) -> anyhow::Result<()> {
     let todo: Vec<usize> = (0..study.arms.len())
         .filter(|&i| {
-            let a = &study.arms[i];
-            let p = arm_paths(out, study, a);
-            !(evaluated(study, &p) && (a.from.is_some() || trained(study, &p)))
+            !complete(
+                study,
+                &study.arms[i],
+                &arm_paths(out, study, &study.arms[i]),
+            )
         })
         .collect();
     let bar = ProgressBar::with_draw_target(
@@ -252,20 +435,21 @@ pub fn run_arms(exe: &Path, out: &Path, study: &StudyConfig) -> anyhow::Result<(
         }),
         Condvar::new(),
     ));
+    // An arm can start when its `from` source is trained, failed here, or will not be run by
+    // anyone (then it fails with the reason).
     let ready = |q: &Queue, i: usize| -> bool {
-        match study.arms[i].from.as_deref() {
-            None => true,
-            Some(src) => {
-                let j = study.arms.iter().position(|a| a.name == src);
-                j.is_none_or(|j| {
-                    q.finished.contains(&j)
-                        || !q.pending.contains(&j) && {
-                            let p = arm_paths(out, study, &study.arms[j]);
-                            trained(study, &p)
-                        }
-                })
-            }
-        }
+        let Some(src) = study.arms[i].from.as_deref() else {
+            return true;
+        };
+        let Some(j) = study.arms.iter().position(|a| a.name == src) else {
+            return true;
+        };
+        let source = &study.arms[j];
+        trained(study, &arm_paths(out, study, source))
+            || q.finished.contains(&j)
+            || !q.pending.contains(&j)
+                && !q.running.contains(&j)
+                && !ArmLock::held_by_other(out, source)
     };
     let ready = &ready;
     let preset_horizon = study.preset_horizon()?;
@@ -281,30 +465,49 @@ pub fn run_arms(exe: &Path, out: &Path, study: &StudyConfig) -> anyhow::Result<(
                         if q.pending.is_empty() {
                             break None;
                         }
-                        if let Some(pos) = q.pending.iter().position(|&i| ready(&q, i)) {
-                            break Some(q.pending.remove(pos));
+                        let pos = q.pending.iter().position(|&i| {
+                            ready(&q, i) && !ArmLock::held_by_other(out, &study.arms[i])
+                        });
+                        if let Some(pos) = pos {
+                            let i = q.pending.remove(pos);
+                            match ArmLock::take(out, &study.arms[i]) {
+                                Ok(Some(l)) => {
+                                    q.running.push(i);
+                                    break Some((i, Ok(l)));
+                                }
+                                Ok(None) => q.pending.insert(pos, i),
+                                Err(e) => {
+                                    q.running.push(i);
+                                    break Some((i, Err(e)));
+                                }
+                            }
                         }
-                        q = cv.wait(q).expect("study queue");
+                        // Wait for an arm of this process, or poll other processes' locks.
+                        q = cv
+                            .wait_timeout(q, std::time::Duration::from_secs(5))
+                            .expect("study queue")
+                            .0;
                     }
                 };
-                let Some(i) = next else {
+                let Some((i, taken)) = next else {
                     cv.notify_all();
                     return;
                 };
                 let arm = &study.arms[i];
-                bar.println(format!(
-                    "[study] arm {}: {}",
-                    arm.name,
-                    arm.variant(preset_horizon)
-                ));
-                let result = run_arm(exe, out, study, arm);
+                say(
+                    &bar,
+                    format!("[study] arm {}: {}", arm.name, arm.variant(preset_horizon)),
+                );
+                let result = taken.and_then(|_lock| run_arm(exe, out, study, arm));
                 let mut q = lock.lock().expect("study queue");
-                if let Err(e) = result {
-                    say(&bar, format!("[study] arm {} failed: {e:#}", arm.name));
-                    q.failed.push((arm.name.clone(), format!("{e:#}")));
-                } else {
-                    say(&bar, format!("[study] arm {} done", arm.name));
+                match result {
+                    Err(e) => {
+                        say(&bar, format!("[study] arm {} failed: {e:#}", arm.name));
+                        q.failed.push((arm.name.clone(), format!("{e:#}")));
+                    }
+                    Ok(()) => say(&bar, format!("[study] arm {} done", arm.name)),
                 }
+                q.running.retain(|&r| r != i);
                 q.finished.push(i);
                 bar.inc(1);
                 cv.notify_all();

@@ -419,6 +419,9 @@ impl Stage for RlStage {
                 std::fs::copy(&src, dir.join(f))?;
             }
         }
-        self.save_settings(dir)
+        self.save_settings(dir)?;
+        // The runner fsyncs the directory and renames it into place; the manifest hashes
+        // every file a resume or a load reads, so a damaged one is refused by name.
+        write_back::record_checkpoint_hashes(dir)
     }
 }

@@ -122,10 +122,10 @@ impl RlRun {
             data.ds.tasks().to_vec(),
             &dev,
         )?;
-        // c_k: estimated once before RL on frozen SFT rollouts, stored with the run; a resumed
-        // run reads it back.
+        // c_k: estimated once before RL on frozen SFT rollouts, stored with the run and its
+        // checkpoints; a resumed run reads the checkpoint's copy back (hash-verified).
         let scale = match &args.resume {
-            Some(r) => write_back::load(r)?,
+            Some(r) => write_back::load_for_resume(r)?,
             None => {
                 let mut ca = args.clone();
                 ca.steps = c_batches.max(1) as u64;
