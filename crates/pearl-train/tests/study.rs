@@ -205,7 +205,7 @@ fn a_failing_arm_is_reported_and_the_others_finish() -> anyhow::Result<()> {
     let err = format!("{:#}", study::run(&exe, &cfg, &out, 1).err().unwrap());
     assert!(err.contains("bad") && err.contains("train.log"), "{err}");
     let cfg = StudyConfig::load(&cfg)?;
-    let report = study::write_report(&out, &cfg, 1)?.report;
+    let report = study::write_report(&out, &cfg, None)?.report;
     assert_eq!(report.pending, vec!["bad".to_string()]);
     assert_eq!(report.arms.len(), 1);
     Ok(())

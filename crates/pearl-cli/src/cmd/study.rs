@@ -17,6 +17,10 @@ pub struct StudyArgs {
     /// Only rewrite the report from what `--out` holds (no training, no evaluation).
     #[arg(long)]
     pub report_only: bool,
+    /// With `--report-only`: time the latency table now (on an otherwise idle machine; a full
+    /// run times it after its last arm).
+    #[arg(long, requires = "report_only")]
+    pub bench: bool,
     /// Timed queries per K of the latency table.
     #[arg(long, default_value_t = 20)]
     pub bench_iters: usize,
@@ -25,7 +29,7 @@ pub struct StudyArgs {
 pub fn run(a: StudyArgs) -> anyhow::Result<()> {
     let outputs = if a.report_only {
         let study = pearl_train::study::StudyConfig::load(&a.config)?;
-        pearl_train::study::write_report(&a.out, &study, a.bench_iters)?
+        pearl_train::study::write_report(&a.out, &study, a.bench.then_some(a.bench_iters))?
     } else {
         let exe = std::env::current_exe()?;
         pearl_train::study::run(&exe, &a.config, &a.out, a.bench_iters)?

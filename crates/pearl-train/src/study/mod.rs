@@ -24,14 +24,22 @@ pub struct StudyOutputs {
     pub report: StudyReport,
 }
 
-/// Latency per K at batch 1 on the first trained K = 4 method arm's checkpoint (cached in
-/// `OUT/latency.json`; `None` before that arm is trained).
-fn latency(out: &Path, study: &StudyConfig, iters: usize) -> anyhow::Result<Vec<LatencyRow>> {
+/// Latency per K at batch 1 on the first trained K = 4 method arm's checkpoint, cached in
+/// `OUT/latency.json`. Measured only with `measure` set (timings want an otherwise idle
+/// machine: `run` measures after its last arm, `--report-only` only with `--bench`); else the
+/// cached rows, if any.
+fn latency(
+    out: &Path,
+    study: &StudyConfig,
+    iters: usize,
+    measure: bool,
+) -> anyhow::Result<Vec<LatencyRow>> {
     let cache = out.join("latency.json");
-    if let Ok(text) = std::fs::read_to_string(&cache) {
-        if let Ok(rows) = serde_json::from_str(&text) {
-            return Ok(rows);
-        }
+    if !measure {
+        return Ok(std::fs::read_to_string(&cache)
+            .ok()
+            .and_then(|t| serde_json::from_str(&t).ok())
+            .unwrap_or_default());
     }
     let Some(arm) = study
         .arms
@@ -63,17 +71,18 @@ fn latency(out: &Path, study: &StudyConfig, iters: usize) -> anyhow::Result<Vec<
             world_model_pct: r.share.world_model,
         })
     })?;
-    std::fs::write(&cache, serde_json::to_string_pretty(&rows)?)?;
+    pearl_nn::io::write_json_atomic(&cache, &rows)?;
     Ok(rows)
 }
 
-/// Write `study.json`, `study.md` and `study.png` from what `out` holds now.
+/// Write `study.json`, `study.md` and `study.png` from what `out` holds now; with
+/// `bench_iters`, measure the latency table first (see [`latency`]).
 pub fn write_report(
     out: &Path,
     study: &StudyConfig,
-    bench_iters: usize,
+    bench_iters: Option<usize>,
 ) -> anyhow::Result<StudyOutputs> {
-    let lat = latency(out, study, bench_iters)?;
+    let lat = latency(out, study, bench_iters.unwrap_or(1), bench_iters.is_some())?;
     let report = report::collect(out, study, lat)?;
     let json = out.join("study.json");
     let markdown = out.join("study.md");
@@ -106,7 +115,8 @@ pub fn run(
         serde_json::to_string_pretty(&study)?,
     )?;
     let arms = run::run_arms(exe, out, &study);
-    let outputs = write_report(out, &study, bench_iters)?;
+    // The latency table is timed once every arm has finished (the machine is then idle).
+    let outputs = write_report(out, &study, arms.is_ok().then_some(bench_iters))?;
     arms?;
     Ok(outputs)
 }
