@@ -132,6 +132,23 @@ def decode_png(data: bytes) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 
 
+def state_window(states: Sequence[np.ndarray], history_len: int) -> list[np.ndarray] | None:
+    """The last `history_len` per-step states, oldest first, the first repeated while fewer were
+    seen (as the training samples pad an episode's start); None when the server wants none."""
+    if history_len <= 0 or not states:
+        return None
+    window = list(states[-history_len:])
+    return [window[0]] * (history_len - len(window)) + window
+
+
+def history_len_of(metadata: Any) -> int:
+    """The proprio history length a Pearl server announces in its metadata (0: none)."""
+    try:
+        return int((metadata or {}).get("history", 0) or 0)
+    except (AttributeError, TypeError, ValueError):
+        return 0
+
+
 def oft_gripper_to_env(actions: np.ndarray) -> np.ndarray:
     """OFT's LIBERO gripper conversion on the last dimension.
 

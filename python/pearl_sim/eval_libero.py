@@ -31,11 +31,13 @@ from .common import (
     Progress,
     close_policy,
     connect_policy,
+    history_len_of,
     infer,
     oft_gripper_to_env,
     resize_image,
     rotate180,
     save_video,
+    state_window,
     write_json,
 )
 from .common import eval_summary, runs_summary  # the results JSON's summaries
@@ -140,7 +142,8 @@ def _resolve_resize(metadata: Any, resize: int) -> int:
     return DEFAULT_RESIZE
 
 
-def libero_request(obs: dict, prompt: str, size: int, reset: bool) -> tuple[dict[str, Any], np.ndarray]:
+def libero_request(obs: dict, prompt: str, size: int, reset: bool,
+                   history: list[np.ndarray] | None = None) -> tuple[dict[str, Any], np.ndarray]:
     img = rotate180(obs["agentview_image"])
     wrist = rotate180(obs["robot0_eye_in_hand_image"])
     req: dict[str, Any] = {
@@ -149,13 +152,18 @@ def libero_request(obs: dict, prompt: str, size: int, reset: bool) -> tuple[dict
         "observation/state": libero_state(obs),
         "prompt": prompt,
     }
+    if history is not None:
+        # The policy trains on the states of consecutive env steps; an open-loop chunk only
+        # queries every few steps, so the client sends the per-step history (oldest first).
+        req["observation/state_history"] = np.stack(history).astype(np.float32)
     if reset:
         req["reset"] = True
     return req, img
 
 
 def run_libero_episode(env, policy, prompt: str, initial_state: np.ndarray, max_steps: int, size: int,
-                       replan_steps: int, fast_render: bool, record_video: bool) -> dict[str, Any]:
+                       replan_steps: int, fast_render: bool, record_video: bool,
+                       history_len: int = 0) -> dict[str, Any]:
     env.reset()
     if fast_render:
         apply_fast_render(env)
@@ -164,6 +172,7 @@ def run_libero_episode(env, policy, prompt: str, initial_state: np.ndarray, max_
     queue: list[np.ndarray] = []
     frames: list[np.ndarray] = []
     infer_ms: list[float] = []
+    states: list[np.ndarray] = []  # one per policy step, the state each query sees last
     error = None
     try:
         while t < max_steps + NUM_STEPS_WAIT:
@@ -172,7 +181,9 @@ def run_libero_episode(env, policy, prompt: str, initial_state: np.ndarray, max_
                 t += 1
                 continue
             if not queue:
-                req, img = libero_request(obs, prompt, size, reset=(queries == 0))
+                states.append(libero_state(obs))
+                req, img = libero_request(obs, prompt, size, reset=(queries == 0),
+                                          history=state_window(states, history_len))
                 t0 = time.perf_counter()
                 chunk = oft_gripper_to_env(infer(policy, req, ACTION_DIM))
                 infer_ms.append((time.perf_counter() - t0) * 1000.0)
@@ -188,6 +199,8 @@ def run_libero_episode(env, policy, prompt: str, initial_state: np.ndarray, max_
             if done:
                 success = True
                 break
+            if queue:
+                states.append(libero_state(obs))  # the next query appends its own
             t += 1
     except PearlSimError:
         raise
@@ -252,7 +265,8 @@ def evaluate(host: str, port: int, suite_name: str, task_ids: list[int] | None, 
             try:
                 for i in range(trials):
                     r = run_libero_episode(env, policy, prompt, init_states[i], max_steps, size, replan_steps,
-                                           fast_render, record_video=video_dir is not None)
+                                           fast_render, record_video=video_dir is not None,
+                                           history_len=history_len_of(metadata))
                     frames = r.pop("frames")
                     steps_task += r["steps"] + NUM_STEPS_WAIT
                     if video_dir is not None:

@@ -17,8 +17,10 @@ from .common import (
     Progress,
     close_policy,
     connect_policy,
+    history_len_of,
     infer,
     save_video,
+    state_window,
     write_json,
 )
 from .common import eval_summary, runs_summary  # the results JSON's summaries
@@ -52,10 +54,7 @@ def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, rep
         if record_video and not frames:
             frames.append(np.concatenate([frame.image, frame.wrist_image], axis=1))
         states.append(frame.state.astype(np.float32))
-        history = None
-        if history_len > 0:
-            window = states[-history_len:]
-            history = [window[0]] * (history_len - len(window)) + window  # repeat the first state, as in training
+        history = state_window(states, history_len)
         t = time.perf_counter()
         chunk = infer(policy, metaworld_request(frame, prompt, reset=(queries == 0), history=history), 4)
         infer_ms.append((time.perf_counter() - t) * 1000.0)
@@ -105,7 +104,7 @@ def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, i
                 for e in range(episodes):
                     r = run_policy_episode(sim, policy, prompts[task], e, replan_steps, max_steps,
                                            record_video=video_dir is not None,
-                                           history_len=int(metadata.get("history", 0) or 0))
+                                           history_len=history_len_of(metadata))
                     frames = r.pop("frames")
                     if video_dir is not None:
                         p = save_video(frames, Path(video_dir) / f"{task}_ep{e:03d}_{'ok' if r['success'] else 'fail'}",

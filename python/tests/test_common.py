@@ -160,3 +160,34 @@ def test_libero_config_written_for_prompting_packaging(tmp_path, monkeypatch):
     monkeypatch.setenv("LIBERO_CONFIG_PATH", str(tmp_path / "cfg2"))
     ensure_libero_config()
     assert not (tmp_path / "cfg2").exists()
+
+
+def test_state_window_pads_with_the_first_state_and_keeps_the_last():
+    from pearl_sim.common import history_len_of, state_window
+
+    s = [np.full(2, i, np.float32) for i in range(5)]
+    assert state_window(s, 0) is None and state_window([], 3) is None
+    w = state_window(s[:2], 4)
+    assert [int(x[0]) for x in w] == [0, 0, 0, 1]
+    assert [int(x[0]) for x in state_window(s, 3)] == [2, 3, 4]
+    assert history_len_of({"history": 8}) == 8
+    assert history_len_of({}) == 0 and history_len_of(None) == 0 and history_len_of({"history": "x"}) == 0
+
+
+def test_libero_request_sends_the_per_step_history():
+    from pearl_sim.eval_libero import libero_request
+
+    obs = {
+        "agentview_image": np.zeros((16, 16, 3), np.uint8),
+        "robot0_eye_in_hand_image": np.zeros((16, 16, 3), np.uint8),
+        "robot0_eef_pos": np.array([0.1, 0.2, 0.3]),
+        "robot0_eef_quat": np.array([0.0, 0.0, 0.0, 1.0]),
+        "robot0_gripper_qpos": np.array([0.04, -0.04]),
+    }
+    hist = [np.full(8, i, np.float32) for i in range(3)]
+    req, _ = libero_request(obs, "pick", 8, reset=True, history=hist)
+    assert req["observation/state_history"].shape == (3, 8)
+    assert req["observation/state_history"].dtype == np.float32
+    assert req["observation/state"].shape == (8,)
+    req, _ = libero_request(obs, "pick", 8, reset=False)
+    assert "observation/state_history" not in req and "reset" not in req
