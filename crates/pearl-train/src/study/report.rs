@@ -8,7 +8,7 @@ use serde::Serialize;
 
 use super::config::StudyConfig;
 use super::run::{arm_paths, evaluated};
-use super::stats::{paired, wilson95, PairedDiff};
+use super::stats::{mean_se, paired, wilson95, PairedDiff};
 use crate::metrics::{read_metrics, METRICS_FILE};
 
 /// The last validation row's diagnostics of a training run.
@@ -60,14 +60,13 @@ fn rl_score_diff(rl: &Path, sft: &Path) -> Option<RlScoreDiff> {
     }
     let n = a.len() as f64;
     let d: Vec<f64> = a.iter().zip(&b).map(|(x, y)| x - y).collect();
-    let diff = d.iter().sum::<f64>() / n;
-    let var = d.iter().map(|x| (x - diff).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+    let (diff, se) = mean_se(&d);
     Some(RlScoreDiff {
         samples: a.len(),
         rl_mean: a.iter().sum::<f64>() / n,
         sft_mean: b.iter().sum::<f64>() / n,
         diff,
-        se: (var / n).sqrt(),
+        se,
         rl_higher: d.iter().filter(|&&x| x > 0.0).count(),
     })
 }

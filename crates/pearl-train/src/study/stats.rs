@@ -31,28 +31,34 @@ pub struct PairedDiff {
     pub sign_p: f64,
 }
 
+/// Mean of `d` and its standard error `sd(d) / sqrt(n)` (sample sd; 0 for one value).
+pub fn mean_se(d: &[f64]) -> (f64, f64) {
+    let n = d.len().max(1) as f64;
+    let mean = d.iter().sum::<f64>() / n;
+    let var = if d.len() > 1 {
+        d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
+    } else {
+        0.0
+    };
+    (mean, (var / n).sqrt())
+}
+
 pub fn paired(a: &[bool], b: &[bool]) -> Option<PairedDiff> {
     if a.len() != b.len() || a.is_empty() {
         return None;
     }
-    let n = a.len() as f64;
     let d: Vec<f64> = a
         .iter()
         .zip(b)
         .map(|(&x, &y)| x as u8 as f64 - y as u8 as f64)
         .collect();
-    let mean = d.iter().sum::<f64>() / n;
-    let var = if a.len() > 1 {
-        d.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1.0)
-    } else {
-        0.0
-    };
+    let (diff, se) = mean_se(&d);
     let a_only = a.iter().zip(b).filter(|(&x, &y)| x && !y).count();
     let b_only = a.iter().zip(b).filter(|(&x, &y)| !x && y).count();
     Some(PairedDiff {
         pairs: a.len(),
-        diff: mean,
-        se: (var / n).sqrt(),
+        diff,
+        se,
         a_only,
         b_only,
         sign_p: sign_test(a_only, b_only),
