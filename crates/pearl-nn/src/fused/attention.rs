@@ -7,10 +7,11 @@
 //! attention matrix lives only per (batch, head) in scratch and the backward recomputes it
 //! (flash-attention style) instead of storing it.
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result, Shape, Storage, Tensor, D};
+use candle_core::{CustomOp3, Layout, Result, Storage, Tensor, D};
 
+use super::kernel::{all3, fused3, kernel_op, unpack, Args, Kernel, Out};
 use super::softmax::softmax_row;
-use super::{for_rows, slice, storage, supported, unpack, unsupported, Real};
+use super::{rows, slice, supported, Real};
 
 /// Attention with an optional additive mask; fused on the CPU for f32/f64, composite
 /// otherwise (also when the mask itself requires a gradient).
@@ -21,12 +22,9 @@ pub fn attention(
     mask: Option<&Tensor>,
     scale: f64,
 ) -> Result<Tensor> {
-    if let Some(op) = plan(q, k, v, mask, scale)? {
-        return q
-            .contiguous()?
-            .apply_op3(&k.contiguous()?, &v.contiguous()?, op);
-    }
-    attention_composite(q, k, v, mask, scale)
+    fused3(plan(q, k, v, mask, scale)?, (q, k, v), || {
+        attention_composite(q, k, v, mask, scale)
+    })
 }
 
 /// The differentiable composite expression.
@@ -98,6 +96,7 @@ struct Mask {
     strides: [usize; 4],
 }
 
+#[derive(Clone)]
 struct Attention {
     scale: f64,
     mask: Option<Mask>,
@@ -111,6 +110,19 @@ struct Dims {
     tk: usize,
     dh: usize,
     dv: usize,
+}
+
+impl Dims {
+    /// Values per (batch, head) of q, k and v.
+    fn per_head(&self) -> (usize, usize, usize) {
+        (self.tq * self.dh, self.tk * self.dh, self.tk * self.dv)
+    }
+}
+
+/// The `bh`-th block of `n` values of `x`.
+#[inline]
+fn head<T>(x: &[T], bh: usize, n: usize) -> &[T] {
+    &x[bh * n..(bh + 1) * n]
 }
 
 fn dims(op: &str, lq: &Layout, lk: &Layout, lv: &Layout) -> Result<Dims> {
@@ -131,71 +143,101 @@ fn dims(op: &str, lq: &Layout, lk: &Layout, lv: &Layout) -> Result<Dims> {
     }
 }
 
-/// Runs `f(mask_slice)` with the mask's CPU data (empty when there is no mask).
-fn with_mask<T: Real, R>(mask: &Option<Mask>, op: &str, f: impl FnOnce(&[T]) -> R) -> Result<R> {
-    match mask {
-        None => Ok(f(&[])),
-        Some(m) => {
-            let (s, l) = m.t.storage_and_layout();
-            match &*s {
-                Storage::Cpu(cs) => Ok(f(slice::<T>(cs, l, op)?)),
-                _ => candle_core::bail!("{op}: mask must be on the CPU"),
-            }
+/// Runs `f` on the CPU data of the contiguous `t` (`what` names it in errors).
+fn with_cpu<T: Real, R>(
+    t: &Tensor,
+    op: &str,
+    what: &str,
+    f: impl FnOnce(&[T]) -> Result<R>,
+) -> Result<R> {
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        Storage::Cpu(cs) => f(slice::<T>(cs, l, op)?),
+        _ => candle_core::bail!("{op}: {what} must be on the CPU"),
+    }
+}
+
+/// One attention problem: the inputs, the mask's values (empty without a mask) and strides.
+struct Qkv<'a, T> {
+    q: &'a [T],
+    k: &'a [T],
+    v: &'a [T],
+    mask: &'a [T],
+    ms: Option<[usize; 4]>,
+    dm: Dims,
+    scale: T,
+}
+
+impl Attention {
+    /// Runs `f` on the problem of the kernel inputs `args` under this scale and mask.
+    fn with_qkv<T: Real, R>(
+        &self,
+        op: &str,
+        [(q, lq), (k, lk), (v, lv)]: Args<T, 3>,
+        f: impl FnOnce(&Qkv<T>) -> Result<R>,
+    ) -> Result<R> {
+        let dm = dims(op, lq, lk, lv)?;
+        let (ms, scale) = (
+            self.mask.as_ref().map(|m| m.strides),
+            T::from_f64(self.scale),
+        );
+        let run = |mask: &[T]| {
+            f(&Qkv {
+                q,
+                k,
+                v,
+                mask,
+                ms,
+                dm,
+                scale,
+            })
+        };
+        match &self.mask {
+            None => run(&[]),
+            Some(m) => with_cpu(&m.t, op, "mask", run),
         }
     }
 }
 
-/// Attention probabilities of query row `i` of head `bh` into `p` (length Tk).
-#[allow(clippy::too_many_arguments)]
+/// Attention probabilities of query row `i` of head `(bi, hi)` into `p` (length Tk), with
+/// the scores in `s`.
 #[inline]
 fn probs<T: Real>(
+    pb: &Qkv<T>,
     qi: &[T],
     kb: &[T],
-    mask: &[T],
-    ms: Option<[usize; 4]>,
     (bi, hi, i): (usize, usize, usize),
-    dm: Dims,
-    scale: T,
     s: &mut [T],
     p: &mut [T],
 ) {
+    let dm = pb.dm;
     for j in 0..dm.tk {
         let kj = &kb[j * dm.dh..(j + 1) * dm.dh];
         let mut dot = T::zero();
         for e in 0..dm.dh {
             dot += qi[e] * kj[e];
         }
-        let mut v = dot * scale;
-        if let Some(st) = ms {
-            v += mask[bi * st[0] + hi * st[1] + i * st[2] + j * st[3]];
+        let mut v = dot * pb.scale;
+        if let Some(st) = pb.ms {
+            v += pb.mask[bi * st[0] + hi * st[1] + i * st[2] + j * st[3]];
         }
         s[j] = v;
     }
     softmax_row(s, p);
 }
 
-fn fwd<T: Real>(
-    q: &[T],
-    k: &[T],
-    v: &[T],
-    mask: &[T],
-    ms: Option<[usize; 4]>,
-    dm: Dims,
-    scale: f64,
-) -> Vec<T> {
-    let scale = T::from_f64(scale);
+fn fwd<T: Real>(pb: &Qkv<T>) -> Vec<T> {
+    let (dm, q, k, v) = (pb.dm, pb.q, pb.k, pb.v);
+    let (nq, nk, nv) = dm.per_head();
     let row = dm.tq * dm.dv;
-    let mut out = vec![T::zero(); dm.b * dm.h * row];
-    for_rows(&mut out, row, |bh, o| {
+    rows(dm.b * dm.h * row, row, |bh, o| {
         let (bi, hi) = (bh / dm.h, bh % dm.h);
-        let qb = &q[bh * dm.tq * dm.dh..(bh + 1) * dm.tq * dm.dh];
-        let kb = &k[bh * dm.tk * dm.dh..(bh + 1) * dm.tk * dm.dh];
-        let vb = &v[bh * dm.tk * dm.dv..(bh + 1) * dm.tk * dm.dv];
+        let (qb, kb, vb) = (head(q, bh, nq), head(k, bh, nk), head(v, bh, nv));
         let mut s = vec![T::zero(); dm.tk];
         let mut p = vec![T::zero(); dm.tk];
         for i in 0..dm.tq {
             let qi = &qb[i * dm.dh..(i + 1) * dm.dh];
-            probs(qi, kb, mask, ms, (bi, hi, i), dm, scale, &mut s, &mut p);
+            probs(pb, qi, kb, (bi, hi, i), &mut s, &mut p);
             let oi = &mut o[i * dm.dv..(i + 1) * dm.dv];
             for j in 0..dm.tk {
                 let vj = &vb[j * dm.dv..(j + 1) * dm.dv];
@@ -204,33 +246,19 @@ fn fwd<T: Real>(
                 }
             }
         }
-    });
-    out
+    })
 }
 
-/// Packed `[dq, dk, dv]`.
-#[allow(clippy::too_many_arguments)]
-fn bwd<T: Real>(
-    q: &[T],
-    k: &[T],
-    v: &[T],
-    g: &[T],
-    mask: &[T],
-    ms: Option<[usize; 4]>,
-    dm: Dims,
-    scale: f64,
-) -> Vec<T> {
-    let scale = T::from_f64(scale);
-    let (nq, nk, nv) = (dm.tq * dm.dh, dm.tk * dm.dh, dm.tk * dm.dv);
+/// Packed `[dq, dk, dv]` under the output gradient `g`.
+fn bwd<T: Real>(pb: &Qkv<T>, g: &[T]) -> Vec<T> {
+    let (dm, q, k, v, scale) = (pb.dm, pb.q, pb.k, pb.v, pb.scale);
+    let (nq, nk, nv) = dm.per_head();
     let row = nq + nk + nv;
     let bh_n = dm.b * dm.h;
-    let mut tmp = vec![T::zero(); bh_n * row];
-    for_rows(&mut tmp, row, |bh, o| {
+    let tmp = rows(bh_n * row, row, |bh, o| {
         let (bi, hi) = (bh / dm.h, bh % dm.h);
-        let qb = &q[bh * nq..(bh + 1) * nq];
-        let kb = &k[bh * nk..(bh + 1) * nk];
-        let vb = &v[bh * nv..(bh + 1) * nv];
-        let gb = &g[bh * dm.tq * dm.dv..(bh + 1) * dm.tq * dm.dv];
+        let (qb, kb, vb) = (head(q, bh, nq), head(k, bh, nk), head(v, bh, nv));
+        let gb = head(g, bh, dm.tq * dm.dv);
         let (dq, rest) = o.split_at_mut(nq);
         let (dk, dvv) = rest.split_at_mut(nk);
         let mut s = vec![T::zero(); dm.tk];
@@ -239,7 +267,7 @@ fn bwd<T: Real>(
         for i in 0..dm.tq {
             let qi = &qb[i * dm.dh..(i + 1) * dm.dh];
             let gi = &gb[i * dm.dv..(i + 1) * dm.dv];
-            probs(qi, kb, mask, ms, (bi, hi, i), dm, scale, &mut s, &mut p);
+            probs(pb, qi, kb, (bi, hi, i), &mut s, &mut p);
             // dP_ij = g_i . v_j ; D_i = sum_j P_ij dP_ij
             let mut di = T::zero();
             for j in 0..dm.tk {
@@ -279,51 +307,19 @@ fn bwd<T: Real>(
     out
 }
 
-impl CustomOp3 for Attention {
-    fn name(&self) -> &'static str {
-        "fused-attention"
-    }
+impl Kernel<3> for Attention {
+    const NAME: &'static str = "fused-attention";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        fn run<T: Real>(
-            op: &Attention,
-            (s1, l1): (&CpuStorage, &Layout),
-            (s2, l2): (&CpuStorage, &Layout),
-            (s3, l3): (&CpuStorage, &Layout),
-        ) -> Result<(Vec<T>, Dims)> {
-            let name = op.name();
-            let dm = dims(name, l1, l2, l3)?;
-            let (q, k, v) = (
-                slice::<T>(s1, l1, name)?,
-                slice::<T>(s2, l2, name)?,
-                slice::<T>(s3, l3, name)?,
-            );
-            let ms = op.mask.as_ref().map(|m| m.strides);
-            let out = with_mask(&op.mask, name, |m: &[T]| fwd(q, k, v, m, ms, dm, op.scale))?;
-            Ok((out, dm))
-        }
-        let args = ((s1, l1), (s2, l2), (s3, l3));
-        let shape = |d: Dims| Shape::from((d.b, d.h, d.tq, d.dv));
-        match s1 {
-            CpuStorage::F32(_) => {
-                let (o, d) = run::<f32>(self, args.0, args.1, args.2)?;
-                Ok(storage(o, shape(d)))
-            }
-            CpuStorage::F64(_) => {
-                let (o, d) = run::<f64>(self, args.0, args.1, args.2)?;
-                Ok(storage(o, shape(d)))
-            }
-            _ => unsupported(self.name(), s1),
-        }
+    fn run<T: Real>(&self, args: Args<T, 3>) -> Out<T> {
+        self.with_qkv(self.op_name(), args, |pb| {
+            let dm = pb.dm;
+            Ok((fwd(pb), (dm.b, dm.h, dm.tq, dm.dv).into()))
+        })
     }
+}
+
+impl CustomOp3 for Attention {
+    kernel_op!(3);
 
     fn bwd(
         &self,
@@ -334,77 +330,45 @@ impl CustomOp3 for Attention {
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let op = AttentionBwd {
-            scale: self.scale,
-            mask: self.mask.clone(),
+            fwd: self.clone(),
             grad: grad.contiguous()?,
         };
         let packed = q.apply_op3_no_bwd(k, v, &op)?;
-        let g = unpack(&packed, &[q.shape(), k.shape(), v.shape()])?;
-        Ok((Some(g[0].clone()), Some(g[1].clone()), Some(g[2].clone())))
+        Ok(all3(unpack(&packed, [q.shape(), k.shape(), v.shape()])?))
     }
 }
 
 /// `(q, k, v)` plus the output gradient -> packed `[dq, dk, dv]`.
 struct AttentionBwd {
-    scale: f64,
-    mask: Option<Mask>,
+    fwd: Attention,
     grad: Tensor,
 }
 
-impl CustomOp3 for AttentionBwd {
-    fn name(&self) -> &'static str {
-        "fused-attention-bwd"
-    }
+impl Kernel<3> for AttentionBwd {
+    const NAME: &'static str = "fused-attention-bwd";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        fn run<T: Real>(
-            op: &AttentionBwd,
-            (s1, l1): (&CpuStorage, &Layout),
-            (s2, l2): (&CpuStorage, &Layout),
-            (s3, l3): (&CpuStorage, &Layout),
-        ) -> Result<Vec<T>> {
-            let name = op.name();
-            let dm = dims(name, l1, l2, l3)?;
-            let (q, k, v) = (
-                slice::<T>(s1, l1, name)?,
-                slice::<T>(s2, l2, name)?,
-                slice::<T>(s3, l3, name)?,
-            );
-            if op.grad.dims() != [dm.b, dm.h, dm.tq, dm.dv] {
+    fn run<T: Real>(&self, args: Args<T, 3>) -> Out<T> {
+        let name = self.op_name();
+        let n: usize = args.iter().map(|(_, l)| l.shape().elem_count()).sum();
+        let out = self.fwd.with_qkv(name, args, |pb| {
+            let dm = pb.dm;
+            if self.grad.dims() != [dm.b, dm.h, dm.tq, dm.dv] {
                 candle_core::bail!("{name}: gradient shape mismatch");
             }
-            let (gs, gl) = op.grad.storage_and_layout();
-            let g = match &*gs {
-                Storage::Cpu(cs) => slice::<T>(cs, gl, name)?,
-                _ => candle_core::bail!("{name}: gradient must be on the CPU"),
-            };
-            let ms = op.mask.as_ref().map(|m| m.strides);
-            with_mask(&op.mask, name, |m: &[T]| {
-                bwd(q, k, v, g, m, ms, dm, op.scale)
-            })
-        }
-        let n = l1.shape().elem_count() + l2.shape().elem_count() + l3.shape().elem_count();
-        let args = ((s1, l1), (s2, l2), (s3, l3));
-        match s1 {
-            CpuStorage::F32(_) => Ok(storage(run::<f32>(self, args.0, args.1, args.2)?, n)),
-            CpuStorage::F64(_) => Ok(storage(run::<f64>(self, args.0, args.1, args.2)?, n)),
-            _ => unsupported(self.name(), s1),
-        }
+            with_cpu(&self.grad, name, "gradient", |g| Ok(bwd(pb, g)))
+        })?;
+        Ok((out, n.into()))
     }
+}
+
+impl CustomOp3 for AttentionBwd {
+    kernel_op!(3);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fused::testutil::{compare, finite_diff, randn};
+    use crate::fused::testutil::{compare, finite_diff, inputs, randn};
     use candle_core::DType;
 
     /// (B, H, Tq, Tk, Dh, Dv)
@@ -436,21 +400,30 @@ mod tests {
         Ok(vec![None, Some(pad), Some(causal), Some(bias)])
     }
 
+    /// `[q, k, v]` (seeds `i`, `10 + i`, `20 + i`) and the masks of shape `i`.
+    #[allow(clippy::type_complexity)]
+    fn cases(dt: DType) -> Result<Vec<(Vec<Tensor>, Vec<Option<Tensor>>, f64)>> {
+        let case =
+            |(i, &(b, h, tq, tk, dh, dv)): (usize, &(usize, usize, usize, usize, usize, usize))| {
+                let i = i as u64;
+                let qkv = inputs(i, &[&[b, h, tq, dh], &[b, h, tk, dh], &[b, h, tk, dv]], dt)?;
+                Ok((
+                    qkv,
+                    masks(30 + i, (b, h, tq, tk), dt)?,
+                    1.0 / (dh as f64).sqrt(),
+                ))
+            };
+        SHAPES.iter().enumerate().map(case).collect()
+    }
+
     #[test]
     fn matches_composite() -> Result<()> {
-        for (i, &(b, h, tq, tk, dh, dv)) in SHAPES.iter().enumerate() {
-            let i = i as u64;
-            let q = randn(i, &[b, h, tq, dh], DType::F32)?;
-            let k = randn(10 + i, &[b, h, tk, dh], DType::F32)?;
-            let v = randn(20 + i, &[b, h, tk, dv], DType::F32)?;
-            let scale = 1.0 / (dh as f64).sqrt();
-            for m in masks(30 + i, (b, h, tq, tk), DType::F32)? {
+        for (qkv, masks, scale) in cases(DType::F32)? {
+            for m in masks {
                 compare(
-                    &[q.clone(), k.clone(), v.clone()],
+                    &qkv,
                     &|t| attention(&t[0], &t[1], &t[2], m.as_ref(), scale),
                     &|t| attention_composite(&t[0], &t[1], &t[2], m.as_ref(), scale),
-                    1e-5,
-                    1e-4,
                 )?;
             }
         }
@@ -459,15 +432,9 @@ mod tests {
 
     #[test]
     fn finite_differences_f64() -> Result<()> {
-        for (i, &(b, h, tq, tk, dh, dv)) in SHAPES.iter().enumerate() {
-            let i = i as u64;
-            let q = randn(i, &[b, h, tq, dh], DType::F64)?;
-            let k = randn(10 + i, &[b, h, tk, dh], DType::F64)?;
-            let v = randn(20 + i, &[b, h, tk, dv], DType::F64)?;
-            for m in masks(30 + i, (b, h, tq, tk), DType::F64)? {
-                finite_diff(&[q.clone(), k.clone(), v.clone()], &|t| {
-                    attention(&t[0], &t[1], &t[2], m.as_ref(), 0.7)
-                })?;
+        for (qkv, masks, _) in cases(DType::F64)? {
+            for m in masks {
+                finite_diff(&qkv, &|t| attention(&t[0], &t[1], &t[2], m.as_ref(), 0.7))?;
             }
         }
         Ok(())

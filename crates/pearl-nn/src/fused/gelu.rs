@@ -6,26 +6,27 @@
 //! is a chain of ~8 elementwise ops (each a full-size temporary; erf alone is ~4% of a
 //! training profile); here the derivative is one pass.
 
-use candle_core::{CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
+use candle_core::{CustomOp1, CustomOp2, Result, Tensor};
 
-use super::{for_rows, slice, storage, supported, unsupported, Real};
+use super::kernel::{fused1, grad1, kernel_op, same_len, Args, Kernel, Out};
+use super::{rows, supported, Real};
 
 /// Exact (erf) GELU; fused on the CPU for f32/f64, candle's `gelu_erf` otherwise.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
-    if supported(&[x]) {
-        x.contiguous()?.apply_op1(Gelu { kind: Kind::Erf })
-    } else {
-        x.gelu_erf()
-    }
+    fused1(
+        supported(&[x]).then_some(Gelu { kind: Kind::Erf }),
+        x,
+        || x.gelu_erf(),
+    )
 }
 
 /// tanh-approximated GELU; fused on the CPU for f32/f64, candle's `gelu` otherwise.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    if supported(&[x]) {
-        x.contiguous()?.apply_op1(Gelu { kind: Kind::Tanh })
-    } else {
-        x.gelu()
-    }
+    fused1(
+        supported(&[x]).then_some(Gelu { kind: Kind::Tanh }),
+        x,
+        || x.gelu(),
+    )
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -75,43 +76,39 @@ fn derivative<T: Real>(kind: Kind, v: T) -> T {
 const CHUNK: usize = 1024;
 
 fn map<T: Real>(x: &[T], f: impl Fn(usize, T) -> T + Sync) -> Vec<T> {
-    let mut out = vec![T::zero(); x.len()];
-    for_rows(&mut out, CHUNK, |r, o| {
+    rows(x.len(), CHUNK, |r, o| {
         let base = r * CHUNK;
         for (k, o) in o.iter_mut().enumerate() {
             *o = f(base + k, x[base + k]);
         }
-    });
-    out
+    })
 }
 
 struct Gelu {
     kind: Kind,
 }
 
-impl CustomOp1 for Gelu {
-    fn name(&self) -> &'static str {
+impl Kernel<1> for Gelu {
+    /// The erf variant's; [`Kernel::op_name`] tells the two apart.
+    const NAME: &'static str = "fused-gelu-erf";
+
+    fn op_name(&self) -> &'static str {
         match self.kind {
             Kind::Erf => "fused-gelu-erf",
             Kind::Tanh => "fused-gelu-tanh",
         }
     }
 
-    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        fn run<T: Real>(op: &Gelu, s: &CpuStorage, l: &Layout) -> Result<Vec<T>> {
-            let x = slice::<T>(s, l, op.name())?;
-            Ok(map(x, |_, v| value(op.kind, v)))
-        }
-        match s {
-            CpuStorage::F32(_) => Ok(storage(run::<f32>(self, s, l)?, l.shape().clone())),
-            CpuStorage::F64(_) => Ok(storage(run::<f64>(self, s, l)?, l.shape().clone())),
-            _ => unsupported(self.name(), s),
-        }
+    fn run<T: Real>(&self, [(x, l)]: Args<T, 1>) -> Out<T> {
+        Ok((map(x, |_, v| value(self.kind, v)), l.shape().clone()))
     }
+}
+
+impl CustomOp1 for Gelu {
+    kernel_op!(1);
 
     fn bwd(&self, x: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<Option<Tensor>> {
-        let dx = x.apply_op2_no_bwd(&grad.contiguous()?, &GeluBwd { kind: self.kind })?;
-        Ok(Some(dx))
+        grad1(x, grad, &GeluBwd { kind: self.kind })
     }
 }
 
@@ -120,44 +117,18 @@ struct GeluBwd {
     kind: Kind,
 }
 
-impl CustomOp2 for GeluBwd {
-    fn name(&self) -> &'static str {
-        "fused-gelu-bwd"
-    }
+impl Kernel<2> for GeluBwd {
+    const NAME: &'static str = "fused-gelu-bwd";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        fn run<T: Real>(
-            op: &GeluBwd,
-            s1: &CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-        ) -> Result<Vec<T>> {
-            let x = slice::<T>(s1, l1, op.name())?;
-            let g = slice::<T>(s2, l2, op.name())?;
-            if x.len() != g.len() {
-                candle_core::bail!("{}: gradient size mismatch", op.name());
-            }
-            Ok(map(x, |i, v| g[i] * derivative(op.kind, v)))
-        }
-        match s1 {
-            CpuStorage::F32(_) => Ok(storage(
-                run::<f32>(self, s1, l1, s2, l2)?,
-                l1.shape().clone(),
-            )),
-            CpuStorage::F64(_) => Ok(storage(
-                run::<f64>(self, s1, l1, s2, l2)?,
-                l1.shape().clone(),
-            )),
-            _ => unsupported(self.name(), s1),
-        }
+    fn run<T: Real>(&self, [(x, l), (g, _)]: Args<T, 2>) -> Out<T> {
+        same_len(self.op_name(), x, g)?;
+        let dx = map(x, |i, v| g[i] * derivative(self.kind, v));
+        Ok((dx, l.shape().clone()))
     }
+}
+
+impl CustomOp2 for GeluBwd {
+    kernel_op!(2);
 }
 
 #[cfg(test)]
@@ -168,28 +139,26 @@ mod tests {
 
     const SHAPES: &[&[usize]] = &[&[2, 3, 16], &[1, 1, 7], &[5], &[3, 700]];
 
+    /// `3 * randn` (seed `i`) of shape `i`.
+    fn cases(dt: DType) -> Result<Vec<[Tensor; 1]>> {
+        let x = |(i, s): (usize, &&[usize])| Ok([(randn(i as u64, s, dt)? * 3.0)?]);
+        SHAPES.iter().enumerate().map(x).collect()
+    }
+
     #[test]
     fn matches_candle() -> Result<()> {
-        for (i, s) in SHAPES.iter().enumerate() {
-            let x = (randn(i as u64, s, DType::F32)? * 3.0)?;
-            compare(
-                std::slice::from_ref(&x),
-                &|t| gelu_erf(&t[0]),
-                &|t| t[0].gelu_erf(),
-                1e-5,
-                1e-4,
-            )?;
-            compare(&[x], &|t| gelu_tanh(&t[0]), &|t| t[0].gelu(), 1e-5, 1e-4)?;
+        for x in cases(DType::F32)? {
+            compare(&x, &|t| gelu_erf(&t[0]), &|t| t[0].gelu_erf())?;
+            compare(&x, &|t| gelu_tanh(&t[0]), &|t| t[0].gelu())?;
         }
         Ok(())
     }
 
     #[test]
     fn finite_differences_f64() -> Result<()> {
-        for (i, s) in SHAPES.iter().enumerate() {
-            let x = (randn(i as u64, s, DType::F64)? * 3.0)?;
-            finite_diff(std::slice::from_ref(&x), &|t| gelu_erf(&t[0]))?;
-            finite_diff(&[x], &|t| gelu_tanh(&t[0]))?;
+        for x in cases(DType::F64)? {
+            finite_diff(&x, &|t| gelu_erf(&t[0]))?;
+            finite_diff(&x, &|t| gelu_tanh(&t[0]))?;
         }
         Ok(())
     }

@@ -19,6 +19,7 @@
 pub mod attention;
 pub mod gated;
 pub mod gelu;
+mod kernel;
 pub mod layer_norm;
 pub mod modulate;
 pub mod rms_norm;
@@ -32,6 +33,9 @@ pub use modulate::{modulate, modulate_composite};
 pub use rms_norm::{rms_norm, rms_norm_composite};
 pub use softmax::{softmax_last_dim, softmax_last_dim_composite};
 
+#[cfg(test)]
+pub(crate) mod testutil;
+
 use candle_core::{bail, CpuStorage, DType, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
@@ -44,51 +48,34 @@ pub(crate) trait Real: WithDType {
     fn maxf(self, other: Self) -> Self;
 }
 
-impl Real for f32 {
-    #[inline(always)]
-    fn sqrt(self) -> Self {
-        f32::sqrt(self)
-    }
-    #[inline(always)]
-    fn exp(self) -> Self {
-        f32::exp(self)
-    }
-    #[inline(always)]
-    fn tanh(self) -> Self {
-        f32::tanh(self)
-    }
-    #[inline(always)]
-    fn erf(self) -> Self {
-        candle_core::cpu::erf::erf_f32(self)
-    }
-    #[inline(always)]
-    fn maxf(self, other: Self) -> Self {
-        f32::max(self, other)
-    }
+macro_rules! impl_real {
+    ($t:ident, $erf:ident) => {
+        impl Real for $t {
+            #[inline(always)]
+            fn sqrt(self) -> Self {
+                $t::sqrt(self)
+            }
+            #[inline(always)]
+            fn exp(self) -> Self {
+                $t::exp(self)
+            }
+            #[inline(always)]
+            fn tanh(self) -> Self {
+                $t::tanh(self)
+            }
+            #[inline(always)]
+            fn erf(self) -> Self {
+                candle_core::cpu::erf::$erf(self)
+            }
+            #[inline(always)]
+            fn maxf(self, other: Self) -> Self {
+                $t::max(self, other)
+            }
+        }
+    };
 }
-
-impl Real for f64 {
-    #[inline(always)]
-    fn sqrt(self) -> Self {
-        f64::sqrt(self)
-    }
-    #[inline(always)]
-    fn exp(self) -> Self {
-        f64::exp(self)
-    }
-    #[inline(always)]
-    fn tanh(self) -> Self {
-        f64::tanh(self)
-    }
-    #[inline(always)]
-    fn erf(self) -> Self {
-        candle_core::cpu::erf::erf_f64(self)
-    }
-    #[inline(always)]
-    fn maxf(self, other: Self) -> Self {
-        f64::max(self, other)
-    }
-}
+impl_real!(f32, erf_f32);
+impl_real!(f64, erf_f64);
 
 /// True when every tensor lives on the CPU and all share one dtype, f32 or f64.
 pub(crate) fn supported(ts: &[&Tensor]) -> bool {
@@ -137,6 +124,27 @@ pub(crate) fn for_rows<T: Send>(out: &mut [T], d: usize, f: impl Fn(usize, &mut 
     }
 }
 
+/// A new buffer of `len` values filled row by row by [`for_rows`].
+pub(crate) fn rows<T: Real>(len: usize, d: usize, f: impl Fn(usize, &mut [T]) + Sync) -> Vec<T> {
+    let mut out = vec![T::zero(); len];
+    for_rows(&mut out, d, f);
+    out
+}
+
+/// A packed gradient buffer `[head (n values) | tail]`: `f` fills the head and returns the
+/// tail (`extra` values, e.g. reduced parameter gradients).
+pub(crate) fn packed<T: Real>(
+    n: usize,
+    extra: usize,
+    f: impl FnOnce(&mut [T]) -> Vec<T>,
+) -> Vec<T> {
+    let mut out = Vec::with_capacity(n + extra);
+    out.resize(n, T::zero());
+    let tail = f(&mut out);
+    out.extend(tail);
+    out
+}
+
 /// Like [`for_rows`], with an accumulator of `acc_len` values shared by all rows (e.g. weight
 /// gradients). Partial sums over fixed row blocks are added in order: deterministic.
 pub(crate) fn for_rows_acc<T: Real>(
@@ -175,18 +183,6 @@ pub(crate) fn storage<T: WithDType>(v: Vec<T>, shape: impl Into<Shape>) -> (CpuS
     (T::to_cpu_storage_owned(v), shape.into())
 }
 
-/// Splits a flat packed gradient buffer into tensors of the given shapes.
-pub(crate) fn unpack(packed: &Tensor, shapes: &[&Shape]) -> Result<Vec<Tensor>> {
-    let mut off = 0;
-    let mut out = Vec::with_capacity(shapes.len());
-    for s in shapes {
-        let n = s.elem_count();
-        out.push(packed.narrow(0, off, n)?.reshape(*s)?);
-        off += n;
-    }
-    Ok(out)
-}
-
 /// Half-precision inputs are normalised in f32; f32/f64 stay as they are.
 pub(crate) fn upcast(x: &Tensor) -> Result<Tensor> {
     match x.dtype() {
@@ -216,78 +212,4 @@ pub(crate) fn for_batches<T: Real>(
         .with_min_len(min_len)
         .for_each(|(bi, (o, a))| f(bi, o, a));
     accs
-}
-
-/// Shared test helpers: random inputs, weighted-sum losses, comparisons.
-#[cfg(test)]
-pub(crate) mod testutil {
-    use crate::rng::Rng;
-    use candle_core::{DType, Device, Result, Tensor, Var};
-
-    pub fn randn(seed: u64, shape: &[usize], dtype: DType) -> Result<Tensor> {
-        Rng::new(seed).randn(shape, dtype, &Device::Cpu)
-    }
-
-    /// max |a - b| / max(max |a|, max |b|, 1e-6): error relative to the tensors' scale.
-    pub fn max_rel(a: &Tensor, b: &Tensor) -> Result<f64> {
-        assert_eq!(a.dims(), b.dims());
-        let a = a.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
-        let b = b.flatten_all()?.to_dtype(DType::F64)?.to_vec1::<f64>()?;
-        let scale = a
-            .iter()
-            .chain(b.iter())
-            .fold(1e-6f64, |m, v| m.max(v.abs()));
-        let diff = a
-            .iter()
-            .zip(&b)
-            .fold(0f64, |m, (x, y)| m.max((x - y).abs()));
-        Ok(diff / scale)
-    }
-
-    /// Compares forward values and the gradients of every input of `fused` and `composite`
-    /// (both applied to the same `Var`s) under the loss `sum(out * r)` with random `r`.
-    pub fn compare(
-        inputs: &[Tensor],
-        fused: &dyn Fn(&[Tensor]) -> Result<Tensor>,
-        composite: &dyn Fn(&[Tensor]) -> Result<Tensor>,
-        fwd_tol: f64,
-        grad_tol: f64,
-    ) -> Result<()> {
-        let vars: Vec<Var> = inputs.iter().map(Var::from_tensor).collect::<Result<_>>()?;
-        let ts: Vec<Tensor> = vars.iter().map(|v| v.as_tensor().clone()).collect();
-        let yf = fused(&ts)?;
-        let yc = composite(&ts)?;
-        let e = max_rel(&yf, &yc)?;
-        assert!(e < fwd_tol, "forward mismatch {e}");
-        let r = randn(99, yf.dims(), yf.dtype())?;
-        let gf = (&yf * &r)?.sum_all()?.backward()?;
-        let gc = (&yc * &r)?.sum_all()?.backward()?;
-        for (i, t) in ts.iter().enumerate() {
-            let a = gf.get(t).expect("fused: missing gradient");
-            let b = gc.get(t).expect("composite: missing gradient");
-            let e = max_rel(a, b)?;
-            assert!(
-                e < grad_tol,
-                "gradient of input {i} {:?} mismatch {e}",
-                t.dims()
-            );
-        }
-        Ok(())
-    }
-
-    /// Central-difference check in f64 of every input of `f` under `sum(f(x) * r)`.
-    pub fn finite_diff(inputs: &[Tensor], f: &dyn Fn(&[Tensor]) -> Result<Tensor>) -> Result<()> {
-        let vars: Vec<Var> = inputs
-            .iter()
-            .map(|t| Var::from_tensor(&t.to_dtype(DType::F64)?))
-            .collect::<Result<_>>()?;
-        let ts = || -> Vec<Tensor> { vars.iter().map(|v| v.as_tensor().clone()).collect() };
-        let r = randn(77, f(&ts())?.dims(), DType::F64)?;
-        let loss = || -> Result<Tensor> { (f(&ts())? * &r)?.sum_all() };
-        for (i, v) in vars.iter().enumerate() {
-            let c = crate::gradcheck::check_var(&format!("input{i}"), v, 12, 1e-5, &loss)?;
-            assert!(c.max_rel_err < 1e-5, "input {i}: {c:?}");
-        }
-        Ok(())
-    }
 }

@@ -4,19 +4,19 @@
 //! [`crate::norm::RmsNorm`]. Exists because candle's fused `ops::rms_norm` records no backward
 //! and the composite expression is four broadcast passes plus temporaries.
 
-use candle_core::{CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor, D};
+use candle_core::{CustomOp2, CustomOp3, Layout, Result, Tensor, D};
 
-use super::{for_rows, for_rows_acc, slice, storage, supported, unpack, unsupported, Real};
+use super::kernel::{fused2, kernel_op, packed_grads, Args, Kernel, Out};
+use super::{for_rows_acc, packed, rows, supported, Real};
 
 /// RMSNorm over the last dim with `weight` of shape (D,). Fused on the CPU for f32/f64.
 pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
     let d = x.dim(D::Minus1)?;
-    if supported(&[x, weight]) && weight.dims() == [d] {
-        x.contiguous()?
-            .apply_op2(&weight.contiguous()?, RmsNormOp { eps })
-    } else {
-        rms_norm_composite(x, weight, eps)
-    }
+    fused2(
+        (supported(&[x, weight]) && weight.dims() == [d]).then_some(RmsNormOp { eps }),
+        (x, weight),
+        || rms_norm_composite(x, weight, eps),
+    )
 }
 
 /// The differentiable composite expression (half precision normalised in f32).
@@ -40,39 +40,35 @@ fn rstd<T: Real>(x: &[T], eps: f64) -> T {
 
 fn fwd<T: Real>(x: &[T], w: &[T], eps: f64) -> Vec<T> {
     let d = w.len();
-    let mut out = vec![T::zero(); x.len()];
-    for_rows(&mut out, d, |r, o| {
+    rows(x.len(), d, |r, o| {
         let xr = &x[r * d..(r + 1) * d];
         let rs = rstd(xr, eps);
         for j in 0..d {
             o[j] = xr[j] * rs * w[j];
         }
-    });
-    out
+    })
 }
 
 /// Packed `[dx (N*D), dw (D)]`.
 fn bwd<T: Real>(x: &[T], w: &[T], g: &[T], eps: f64) -> Vec<T> {
-    let (n, d) = (x.len(), w.len());
-    let mut out = vec![T::zero(); n + d];
-    let (dx, tail) = out.split_at_mut(n);
-    let acc = for_rows_acc(dx, d, d, |r, o, acc| {
-        let xr = &x[r * d..(r + 1) * d];
-        let gr = &g[r * d..(r + 1) * d];
-        let rs = rstd(xr, eps);
-        let mut c = T::zero();
-        for j in 0..d {
-            let xh = xr[j] * rs;
-            c += gr[j] * w[j] * xh;
-            acc[j] += gr[j] * xh;
-        }
-        let c = c / T::from_f64(d as f64);
-        for j in 0..d {
-            o[j] = rs * (gr[j] * w[j] - xr[j] * rs * c);
-        }
-    });
-    tail.copy_from_slice(&acc);
-    out
+    let d = w.len();
+    packed(x.len(), d, |dx| {
+        for_rows_acc(dx, d, d, |r, o, acc| {
+            let xr = &x[r * d..(r + 1) * d];
+            let gr = &g[r * d..(r + 1) * d];
+            let rs = rstd(xr, eps);
+            let mut c = T::zero();
+            for j in 0..d {
+                let xh = xr[j] * rs;
+                c += gr[j] * w[j] * xh;
+                acc[j] += gr[j] * xh;
+            }
+            let c = c / T::from_f64(d as f64);
+            for j in 0..d {
+                o[j] = rs * (gr[j] * w[j] - xr[j] * rs * c);
+            }
+        })
+    })
 }
 
 fn check_d(op: &str, l: &Layout, d: usize) -> Result<()> {
@@ -86,42 +82,17 @@ struct RmsNormOp {
     eps: f64,
 }
 
-impl CustomOp2 for RmsNormOp {
-    fn name(&self) -> &'static str {
-        "fused-rms-norm"
-    }
+impl Kernel<2> for RmsNormOp {
+    const NAME: &'static str = "fused-rms-norm";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        fn run<T: Real>(
-            op: &RmsNormOp,
-            s1: &CpuStorage,
-            l1: &Layout,
-            s2: &CpuStorage,
-            l2: &Layout,
-        ) -> Result<Vec<T>> {
-            let x = slice::<T>(s1, l1, op.name())?;
-            let w = slice::<T>(s2, l2, op.name())?;
-            check_d(op.name(), l1, w.len())?;
-            Ok(fwd(x, w, op.eps))
-        }
-        match s1 {
-            CpuStorage::F32(_) => Ok(storage(
-                run::<f32>(self, s1, l1, s2, l2)?,
-                l1.shape().clone(),
-            )),
-            CpuStorage::F64(_) => Ok(storage(
-                run::<f64>(self, s1, l1, s2, l2)?,
-                l1.shape().clone(),
-            )),
-            _ => unsupported(self.name(), s1),
-        }
+    fn run<T: Real>(&self, [(x, l), (w, _)]: Args<T, 2>) -> Out<T> {
+        check_d(self.op_name(), l, w.len())?;
+        Ok((fwd(x, w, self.eps), l.shape().clone()))
     }
+}
+
+impl CustomOp2 for RmsNormOp {
+    kernel_op!(2);
 
     fn bwd(
         &self,
@@ -130,9 +101,9 @@ impl CustomOp2 for RmsNormOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let packed = x.apply_op3_no_bwd(w, &grad.contiguous()?, &RmsNormBwd { eps: self.eps })?;
-        let g = unpack(&packed, &[x.shape(), w.shape()])?;
-        Ok((Some(g[0].clone()), Some(g[1].clone())))
+        let op = RmsNormBwd { eps: self.eps };
+        let [dx, dw] = packed_grads((x, w), grad, &op, [x.shape(), w.shape()])?;
+        Ok((Some(dx), Some(dw)))
     }
 }
 
@@ -140,77 +111,57 @@ struct RmsNormBwd {
     eps: f64,
 }
 
-impl CustomOp3 for RmsNormBwd {
-    fn name(&self) -> &'static str {
-        "fused-rms-norm-bwd"
-    }
+impl Kernel<3> for RmsNormBwd {
+    const NAME: &'static str = "fused-rms-norm-bwd";
 
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        fn run<T: Real>(
-            op: &RmsNormBwd,
-            (s1, l1): (&CpuStorage, &Layout),
-            (s2, l2): (&CpuStorage, &Layout),
-            (s3, l3): (&CpuStorage, &Layout),
-        ) -> Result<Vec<T>> {
-            let x = slice::<T>(s1, l1, op.name())?;
-            let w = slice::<T>(s2, l2, op.name())?;
-            let g = slice::<T>(s3, l3, op.name())?;
-            check_d(op.name(), l1, w.len())?;
-            Ok(bwd(x, w, g, op.eps))
-        }
-        let n = l1.shape().elem_count() + l2.shape().elem_count();
-        let args = ((s1, l1), (s2, l2), (s3, l3));
-        match s1 {
-            CpuStorage::F32(_) => Ok(storage(run::<f32>(self, args.0, args.1, args.2)?, n)),
-            CpuStorage::F64(_) => Ok(storage(run::<f64>(self, args.0, args.1, args.2)?, n)),
-            _ => unsupported(self.name(), s1),
-        }
+    fn run<T: Real>(&self, [(x, l), (w, lw), (g, _)]: Args<T, 3>) -> Out<T> {
+        check_d(self.op_name(), l, w.len())?;
+        let n = l.shape().elem_count() + lw.shape().elem_count();
+        Ok((bwd(x, w, g, self.eps), n.into()))
     }
+}
+
+impl CustomOp3 for RmsNormBwd {
+    kernel_op!(3);
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::fused::testutil::{compare, finite_diff, randn};
+    use crate::fused::testutil::{compare, finite_diff, inputs};
     use candle_core::DType;
 
     const SHAPES: &[&[usize]] = &[&[2, 3, 16], &[1, 1, 7], &[3, 13], &[1, 5, 33], &[4, 1, 1]];
 
+    /// `[x, w]` (seeds `i`, `10 + i`) of shape `i`, f32 unless `dt` says otherwise.
+    fn case(i: usize, dt: DType) -> Result<Vec<Tensor>> {
+        let d = *SHAPES[i].last().unwrap();
+        inputs(i as u64, &[SHAPES[i], &[d]], dt)
+    }
+
     #[test]
     fn matches_composite() -> Result<()> {
         for (i, s) in SHAPES.iter().enumerate() {
-            let d = *s.last().unwrap();
             // With D = 1 the x-gradient is ~eps / |x|^3: pure cancellation noise in f32, so
             // that case is compared in f64.
-            let dt = if d == 1 { DType::F64 } else { DType::F32 };
-            let x = randn(i as u64, s, dt)?.affine(3.0, 0.5)?;
-            let w = randn(10 + i as u64, &[d], dt)?;
-            compare(
-                &[x, w],
-                &|t| rms_norm(&t[0], &t[1], 1e-6),
-                &|t| rms_norm_composite(&t[0], &t[1], 1e-6),
-                1e-5,
-                1e-4,
-            )?;
+            let dt = if s.last() == Some(&1) {
+                DType::F64
+            } else {
+                DType::F32
+            };
+            let mut v = case(i, dt)?;
+            v[0] = v[0].affine(3.0, 0.5)?;
+            compare(&v, &|t| rms_norm(&t[0], &t[1], 1e-6), &|t| {
+                rms_norm_composite(&t[0], &t[1], 1e-6)
+            })?;
         }
         Ok(())
     }
 
     #[test]
     fn finite_differences_f64() -> Result<()> {
-        for (i, s) in SHAPES.iter().enumerate() {
-            let d = *s.last().unwrap();
-            let x = randn(i as u64, s, DType::F64)?;
-            let w = randn(10 + i as u64, &[d], DType::F64)?;
-            finite_diff(&[x, w], &|t| rms_norm(&t[0], &t[1], 1e-5))?;
+        for i in 0..SHAPES.len() {
+            finite_diff(&case(i, DType::F64)?, &|t| rms_norm(&t[0], &t[1], 1e-5))?;
         }
         Ok(())
     }
