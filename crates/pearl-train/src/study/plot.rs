@@ -11,6 +11,9 @@ use super::report::StudyReport;
 
 /// A variant's family: its label with the `K=..` part taken out.
 fn family(variant: &str) -> String {
+    if let Some(base) = variant.strip_suffix(" + CRG-PRL") {
+        return format!("{} + CRG-PRL", family(base));
+    }
     let rest = variant.split_once(", ").map(|(_, r)| r).unwrap_or("");
     let eval = variant.contains("(eval K=");
     match (eval, rest.is_empty()) {
@@ -103,5 +106,6 @@ mod tests {
         assert_eq!(super::family("K=4, zeros future"), "zeros future");
         assert_eq!(super::family("K=4, H=20"), "H=20");
         assert_eq!(super::family("K=4 (eval K=0)"), "K=4 checkpoint at other K");
+        assert_eq!(super::family("K=4 + CRG-PRL"), "method + CRG-PRL");
     }
 }
