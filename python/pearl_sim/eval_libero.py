@@ -283,7 +283,8 @@ def evaluate(host: str, port: int, suite_name: str, task_ids: list[int] | None, 
                     pass
             dt = time.time() - t_task
             results["tasks"][str(tid)] = {"task_id": tid, "instruction": prompt, **runs_summary(trials_out),
-                                          "env_steps_per_s": steps_task / dt if dt > 0 else None, "trials": trials_out}
+                                          "env_steps_per_s": steps_task / dt if dt > 0 else None,
+                                          "episodes": trials_out}  # "trials" is the count
             write_json(results, out)
         results["summary"] = eval_summary(results["tasks"], time.time() - t_start, suite=suite_name)
         write_json(results, out)

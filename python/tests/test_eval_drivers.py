@@ -120,6 +120,8 @@ def test_eval_libero_protocol(tmp_path):
     # the wait steps open the gripper; the policy's 0 must become the env's +1 (close)
     g0, g1 = np.abs(reqs[0]["observation/state"][6:8]), np.abs(reqs[1]["observation/state"][6:8])
     assert np.all(g0 > 0.03) and np.all(g1 < g0 - 0.005), (g0, g1)
-    tr = res["tasks"]["0"]["trials"][0]
+    task = res["tasks"]["0"]
+    assert task["trials"] == 1 and res["summary"]["overall"]["trials"] == 1
+    tr = task["episodes"][0]
     assert tr["steps"] == 16 and tr["error"] is None and tr["success"] is False
     assert res["config"]["num_steps_wait"] == NUM_STEPS_WAIT and res["config"]["max_steps_is_oft"] is False
