@@ -82,6 +82,16 @@ fn trains_evaluates_pairs_and_resumes() -> anyhow::Result<()> {
          "rl": {"scorer": "learned:r", "steps": 3, "batch_size": 2}}
     ]))?;
     let out = dir.path().join("study");
+    let plan = study::dry_run(&cfg, &out)?;
+    assert!(
+        plan.contains("k4_rl (K=4, zeros future + CRG-PRL): to run"),
+        "{plan}"
+    );
+    assert!(
+        plan.contains("pearl rl --checkpoint") && plan.contains("pearl rl-score"),
+        "{plan}"
+    );
+    assert!(calls(dir.path()).is_empty(), "a dry run runs nothing");
     let o = study::run(&exe, &cfg, &out, 1)?;
     let c = calls(dir.path());
     assert_eq!(
@@ -135,6 +145,11 @@ fn trains_evaluates_pairs_and_resumes() -> anyhow::Result<()> {
     // Everything done: a rerun runs nothing; a lost evaluation is redone alone.
     study::run(&exe, &cfg, &out, 1)?;
     assert_eq!(calls(dir.path()).len(), n);
+    let plan = study::dry_run(&cfg, &out)?;
+    assert!(
+        plan.contains("k0 (K=0): done") && plan.contains("estimated: 0 min"),
+        "{plan}"
+    );
     std::fs::remove_file(out.join("arms/k4_at_k2/eval/eval_metaworld.json"))?;
     study::run(&exe, &cfg, &out, 1)?;
     let c = calls(dir.path());

@@ -21,12 +21,19 @@ pub struct StudyArgs {
     /// run times it after its last arm).
     #[arg(long, requires = "report_only")]
     pub bench: bool,
+    /// List every command the study would still run, with a rough wall time; run nothing.
+    #[arg(long, conflicts_with = "report_only")]
+    pub dry_run: bool,
     /// Timed queries per K of the latency table.
     #[arg(long, default_value_t = 20)]
     pub bench_iters: usize,
 }
 
 pub fn run(a: StudyArgs) -> anyhow::Result<()> {
+    if a.dry_run {
+        print!("{}", pearl_train::study::dry_run(&a.config, &a.out)?);
+        return Ok(());
+    }
     let outputs = if a.report_only {
         let study = pearl_train::study::StudyConfig::load(&a.config)?;
         pearl_train::study::write_report(&a.out, &study, a.bench.then_some(a.bench_iters))?

@@ -100,6 +100,35 @@ pub fn write_report(
     })
 }
 
+/// `--dry-run`: every command the study would still run, arm by arm, with a rough wall time
+/// each and in all (`jobs` arms at once); nothing is run or written.
+pub fn dry_run(config: &Path, out: &Path) -> anyhow::Result<String> {
+    let study = StudyConfig::load(config)?;
+    let h0 = study.preset_horizon()?;
+    let mut text = String::new();
+    let mut total = 0.0;
+    for arm in &study.arms {
+        let steps = run::pending_steps(out, &study, arm);
+        let status = if steps.is_empty() { "done" } else { "to run" };
+        text.push_str(&format!("{} ({}): {status}\n", arm.name, arm.variant(h0)));
+        for s in &steps {
+            total += s.estimate_min;
+            text.push_str(&format!(
+                "  ~{:.0} min  pearl {}\n",
+                s.estimate_min,
+                s.args.join(" ")
+            ));
+        }
+    }
+    text.push_str(&format!(
+        "estimated: {:.0} min of single-threaded runs, ~{:.1} h with {} at once (rates measured on a 2-core CPU)\n",
+        total,
+        total / 60.0 / study.jobs as f64,
+        study.jobs
+    ));
+    Ok(text)
+}
+
 /// Run every arm not done yet with the `pearl` binary `exe`, then write the report (also when
 /// some arms failed: the error comes after the report).
 pub fn run(

@@ -114,11 +114,6 @@ fn record_time(paths: &ArmPaths, key: &str, seconds: f64) -> anyhow::Result<()> 
     Ok(())
 }
 
-/// Run `pearl ARGS` with its output in `log`; an error names the log.
-fn run_logged(exe: &Path, args: &[String], log: &Path) -> anyhow::Result<()> {
-    run_child(exe, args, log, None)
-}
-
 /// Run `pearl ARGS` with stderr (and stdout, unless `stdout_to`) in `log`; `stdout_to` is
 /// written only when the command succeeds.
 fn run_child(
@@ -277,49 +272,92 @@ fn eval_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     ]
 }
 
-/// Train (unless done or `from`), run CRG-PRL (`rl` arms), evaluate and score (unless done)
-/// one arm.
-fn run_arm(exe: &Path, out: &Path, study: &StudyConfig, arm: &Arm) -> anyhow::Result<()> {
+/// One child command an arm still needs.
+pub struct Step {
+    pub args: Vec<String>,
+    pub log: PathBuf,
+    /// Where its stdout goes (`pearl rl-score`'s JSON); else into `log`.
+    pub stdout_to: Option<PathBuf>,
+    /// The `timing.json` key its wall time is recorded under.
+    pub timing_key: Option<&'static str>,
+    /// Rough wall time on the 2-core CPU this study was sized on, in minutes.
+    pub estimate_min: f64,
+}
+
+/// What is left of `arm`, in order: train (unless done or `from`), CRG-PRL and its scores
+/// (`rl` arms), evaluation (unless done). `run_arm` executes it; `--dry-run` prints it.
+pub fn pending_steps(out: &Path, study: &StudyConfig, arm: &Arm) -> Vec<Step> {
     let paths = arm_paths(out, study, arm);
-    std::fs::create_dir_all(&paths.dir)?;
+    let mut steps = vec![];
     if arm.from.is_none() && !trained(study, &paths) {
-        let t = Instant::now();
-        run_logged(
-            exe,
-            &train_args(study, arm, &paths),
-            &paths.dir.join("train.log"),
-        )?;
-        record_time(&paths, "train_s", t.elapsed().as_secs_f64())?;
+        // Measured here (quickstart recipe, 1 thread, another arm on the other core):
+        // 14 min per 1000 steps at K = 0, 47 at K = 4.
+        let per_1000 = 14.0 + 8.25 * arm.k as f64;
+        let left = study
+            .recipe
+            .steps
+            .saturating_sub(checkpoint_step(&paths.sft));
+        steps.push(Step {
+            args: train_args(study, arm, &paths),
+            log: paths.dir.join("train.log"),
+            stdout_to: None,
+            timing_key: Some("train_s"),
+            estimate_min: per_1000 * left as f64 / 1000.0,
+        });
     }
     if let Some(rl) = &arm.rl {
         if checkpoint_step(&paths.rl) < rl.steps {
-            let t = Instant::now();
-            run_logged(
-                exe,
-                &rl_args(study, arm, rl, &paths),
-                &paths.dir.join("rl.log"),
-            )?;
-            record_time(&paths, "rl_s", t.elapsed().as_secs_f64())?;
+            // Measured: 12 s per step at B = 2, M = 4, H_judge = 2 (scaled by B).
+            let b = rl.batch_size.unwrap_or(8) as f64;
+            let left = rl.steps.saturating_sub(checkpoint_step(&paths.rl));
+            steps.push(Step {
+                args: rl_args(study, arm, rl, &paths),
+                log: paths.dir.join("rl.log"),
+                stdout_to: None,
+                timing_key: Some("rl_s"),
+                estimate_min: left as f64 * 12.0 * b / 2.0 / 60.0,
+            });
         }
-        let log = paths.dir.join("rl_score.log");
         for (ckpt, to) in [
             (&paths.rl, &paths.rl_score),
             (&paths.sft, &paths.rl_score_sft),
         ] {
             if !to.is_file() {
                 let setup = paths.dir.join("rl_score_setup");
-                run_child(exe, &rl_score_args(study, rl, ckpt, &setup), &log, Some(to))?;
+                steps.push(Step {
+                    args: rl_score_args(study, rl, ckpt, &setup),
+                    log: paths.dir.join("rl_score.log"),
+                    stdout_to: Some(to.clone()),
+                    timing_key: None,
+                    estimate_min: 1.0,
+                });
             }
         }
     }
     if !evaluated(study, &paths) {
+        // Measured: 2-6 min for 50 Meta-World episodes.
+        let episodes = study.episodes * study.tasks.split(',').filter(|t| !t.is_empty()).count();
+        steps.push(Step {
+            args: eval_args(study, arm, &paths),
+            log: paths.dir.join("eval.log"),
+            stdout_to: None,
+            timing_key: Some("eval_s"),
+            estimate_min: 5.0 * episodes as f64 / 50.0,
+        });
+    }
+    steps
+}
+
+/// Run what is left of one arm.
+fn run_arm(exe: &Path, out: &Path, study: &StudyConfig, arm: &Arm) -> anyhow::Result<()> {
+    let paths = arm_paths(out, study, arm);
+    std::fs::create_dir_all(&paths.dir)?;
+    for step in pending_steps(out, study, arm) {
         let t = Instant::now();
-        run_logged(
-            exe,
-            &eval_args(study, arm, &paths),
-            &paths.dir.join("eval.log"),
-        )?;
-        record_time(&paths, "eval_s", t.elapsed().as_secs_f64())?;
+        run_child(exe, &step.args, &step.log, step.stdout_to.as_deref())?;
+        if let Some(key) = step.timing_key {
+            record_time(&paths, key, t.elapsed().as_secs_f64())?;
+        }
     }
     Ok(())
 }
