@@ -13,6 +13,7 @@ use crate::config::PearlConfig;
 use crate::meta_query::{MetaQueries, MetaQuerySplit};
 use crate::proprio::ProprioEncoder;
 use crate::refine::composer::WorldQueryComposer;
+use crate::refine::future_control::FutureControl;
 use crate::refine::future_encoder::FutureEncoder;
 use crate::refine::refine_net::RefineNet;
 use crate::refine::rollout::{RefineTrace, RefinementLoop};
@@ -127,6 +128,13 @@ impl PearlPolicy {
 
     pub fn config(&self) -> &PearlConfig {
         &self.cfg
+    }
+    /// Read `control` instead of the configured future from now on (an inference-time
+    /// ablation: a policy trained on imagined futures, evaluated on another's or on zeros).
+    pub fn set_future_control(&mut self, control: FutureControl) {
+        self.cfg.refine.future_control = control;
+        self.refine.future_control = control;
+        self.refine.future_bank = Default::default();
     }
     pub fn world_model(&self) -> &SharedWorldModel {
         &self.world_model

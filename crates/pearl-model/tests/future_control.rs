@@ -78,3 +78,63 @@ fn a_lone_shuffled_query_reads_an_earlier_querys_future() -> anyhow::Result<()> 
     assert!(diff(&second[0], &a_real[0])? < 1e-6);
     Ok(())
 }
+
+fn bits(t: &Tensor) -> anyhow::Result<Vec<u32>> {
+    Ok(t.flatten_all()?
+        .to_vec1::<f32>()?
+        .into_iter()
+        .map(f32::to_bits)
+        .collect())
+}
+
+/// The controls change only what the FutureEncoder reads: with the same weights and plan noise,
+/// everything computed before the first future (visual tokens, initial plan, anchor and first
+/// query) is bit-identical, the actions of a K > 0 forward change, and at K = 0 (no future
+/// read at all) the actions are bit-identical.
+#[test]
+fn controls_change_the_actions_and_nothing_before_the_future() -> anyhow::Result<()> {
+    let run = |control: FutureControl, k: usize| -> anyhow::Result<pearl_model::PolicyOutput> {
+        let mut cfg = PearlConfig::small().with_dims(4, 4).with_vocab(64);
+        cfg.backbone.llm.num_hidden_layers = 1;
+        cfg.refine.future_control = control;
+        let store = ParamStore::new(0, trainable_sft);
+        let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+        // RefineNet's output projection starts at zero (the near-identity start); give it
+        // weights so that what it reads reaches the plan.
+        let mut rng = Rng::new(3);
+        for (_, v) in store.vars_where(|n| n.contains("refine_net.out_proj")) {
+            let t = Tensor::new(rng.normal_vec(v.elem_count()), &Device::Cpu)?
+                .reshape(v.shape())?
+                .affine(0.1, 0.0)?;
+            v.set(&t)?;
+        }
+        let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
+        let opts = ForwardOptions {
+            k,
+            train: false,
+            plan_noise: true,
+        };
+        Ok(p.forward(&x, opts, &mut Rng::new(7))?)
+    };
+    let real = run(FutureControl::Imagined, 2)?;
+    for control in [FutureControl::Zeros, FutureControl::Shuffled] {
+        let c = run(control, 2)?;
+        let (a, b) = (&real.trace, &c.trace);
+        assert_eq!(bits(&a.z_vis)?, bits(&b.z_vis)?, "{control:?}");
+        assert_eq!(bits(&a.z_tilde0)?, bits(&b.z_tilde0)?, "{control:?}");
+        assert_eq!(bits(&a.q_anchor)?, bits(&b.q_anchor)?, "{control:?}");
+        assert_eq!(bits(&a.rounds[0].z)?, bits(&b.rounds[0].z)?, "{control:?}");
+        assert_eq!(bits(&a.rounds[0].q)?, bits(&b.rounds[0].q)?, "{control:?}");
+        assert!(
+            diff(&real.actions, &c.actions)? > 1e-6,
+            "{control:?} must change the actions"
+        );
+        let k0 = run(control, 0)?;
+        assert_eq!(
+            bits(&run(FutureControl::Imagined, 0)?.actions)?,
+            bits(&k0.actions)?,
+            "{control:?} at K = 0"
+        );
+    }
+    Ok(())
+}

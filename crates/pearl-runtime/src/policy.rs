@@ -112,6 +112,14 @@ impl Policy {
         Ok(self)
     }
 
+    /// Read `control` instead of the checkpoint's future (`pearl eval --future-control`: how much
+    /// a policy relies on what it imagines, without retraining).
+    pub fn with_future_control(mut self, control: pearl_model::refine::FutureControl) -> Self {
+        self.model.set_future_control(control);
+        self.cfg.refine.future_control = control;
+        self
+    }
+
     /// Seed of the plan noise and rollout template of every call.
     pub fn with_seed(mut self, seed: u64) -> Self {
         self.seed = seed;

@@ -779,3 +779,46 @@ fn resume_recovers_from_an_interrupted_save() -> anyhow::Result<()> {
     );
     Ok(())
 }
+
+/// `pearl train --horizon 20` (the study's Table 4 arms): the data's chunks and the head follow
+/// H, and the checkpoint serves 20-step chunks (runtime and server metadata).
+#[test]
+fn horizon_20_trains_and_serves_a_20_step_chunk() -> anyhow::Result<()> {
+    use pearl_train::stages::sft::{train, SftOptions};
+    let (tmp, data) = fresh_dataset()?;
+    let out = tmp.path().join("sft_h20");
+    let mut a = args(&data, &out, 2);
+    a.ckpt_every = 2;
+    let o = SftOptions {
+        allow_untrained_wm: true,
+        k: Some(1),
+        horizon: Some(20),
+        ..SftOptions::default()
+    };
+    train(&a, &o)?;
+    let policy = pearl_runtime::Policy::from_checkpoint(&out, &Device::Cpu)?;
+    assert_eq!(policy.config().action_head.horizon, 20);
+    assert_eq!(policy.metadata().action_horizon, 20);
+    let frame = pearl_runtime::ImageU8::new(64, 64, vec![90; 64 * 64 * 3])?;
+    let obs = policy.observation(
+        vec![frame.clone(), frame],
+        vec![0.1; 4],
+        "reach the red target",
+    );
+    let chunk = policy.act(&obs)?;
+    assert_eq!(chunk.len(), 20);
+    assert!(chunk
+        .iter()
+        .all(|r| r.len() == 4 && r.iter().all(|x| x.is_finite())));
+    // H = 0 is refused with the reason, not a panic.
+    let err = train(
+        &args(&data, &tmp.path().join("h0"), 1),
+        &SftOptions {
+            horizon: Some(0),
+            ..o
+        },
+    )
+    .unwrap_err();
+    assert!(format!("{err:#}").contains("--horizon"), "{err:#}");
+    Ok(())
+}

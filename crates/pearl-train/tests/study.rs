@@ -78,6 +78,8 @@ fn trains_evaluates_pairs_and_resumes() -> anyhow::Result<()> {
         {"name": "k0", "k": 0},
         {"name": "k4", "k": 4, "future_control": "zeros"},
         {"name": "k4_at_k2", "k": 4, "future_control": "zeros", "from": "k4", "eval_k": 2},
+        {"name": "k4_eval_shuffled", "k": 4, "future_control": "zeros", "from": "k4",
+         "eval_future_control": "shuffled", "compare": "k4"},
         {"name": "k4_rl", "k": 4, "future_control": "zeros", "from": "k4",
          "rl": {"scorer": "learned:r", "steps": 3, "batch_size": 2}}
     ]))?;
@@ -101,9 +103,13 @@ fn trains_evaluates_pairs_and_resumes() -> anyhow::Result<()> {
     );
     assert_eq!(
         c.iter().filter(|l| l.starts_with("eval")).count(),
-        4,
+        5,
         "{c:#?}"
     );
+    // The inference-time control evaluates the trained checkpoint with another future.
+    assert!(c.iter().any(|l| l.starts_with("eval")
+        && l.contains("arms/k4/sft")
+        && l.contains("--future-control shuffled")));
     // CRG-PRL starts from the source arm's SFT checkpoint; the RL checkpoint is evaluated and
     // both are scored.
     assert!(c
@@ -129,6 +135,14 @@ fn trains_evaluates_pairs_and_resumes() -> anyhow::Result<()> {
     // K = 4 succeeds at e = 2, 5; K = 0 at e = 0, 3: 4 discordant each way.
     assert_eq!((p.diff.a_only, p.diff.b_only), (4, 4));
     assert_eq!(arm("k4_at_k2").eval_k, 2);
+    assert_eq!(
+        arm("k4_eval_shuffled").variant,
+        "K=4, zeros future (eval: shuffled future)"
+    );
+    assert_eq!(
+        arm("k4_eval_shuffled").paired.as_ref().unwrap().against,
+        "k4"
+    );
     assert_eq!(arm("k0").train.as_ref().unwrap().plan_to_anchor, Some(2.0));
     assert_eq!(arm("k4_rl").paired.as_ref().unwrap().against, "k4");
     let s = arm("k4_rl").rl_score.as_ref().unwrap_or_else(|| {
@@ -223,5 +237,70 @@ fn a_failing_arm_is_reported_and_the_others_finish() -> anyhow::Result<()> {
     let report = study::write_report(&out, &cfg, None)?.report;
     assert_eq!(report.pending, vec!["bad".to_string()]);
     assert_eq!(report.arms.len(), 1);
+    Ok(())
+}
+
+#[test]
+fn a_report_imported_into_a_fresh_directory_runs_only_the_missing_arms() -> anyhow::Result<()> {
+    let (dir, exe, cfg) =
+        setup(serde_json::json!([{"name": "k0", "k": 0}, {"name": "k4", "k": 4}]))?;
+    let first = dir.path().join("first");
+    let earlier = study::run(&exe, &cfg, &first, 1)?.report;
+    let report = first.join("study.json");
+    // The grown study: `k0` as before, `k4` changed, a new arm, and an arm that evaluates the
+    // imported (checkpoint-less) `k0` at another K.
+    let text = std::fs::read_to_string(&cfg)?;
+    let mut grown: serde_json::Value = serde_json::from_str(&text)?;
+    grown["arms"] = serde_json::json!([
+        {"name": "k0", "k": 0},
+        {"name": "k4", "k": 4, "future_control": "zeros"},
+        {"name": "k1", "k": 1},
+        {"name": "k0_at_k1", "k": 0, "from": "k0", "eval_k": 1}
+    ]);
+    let grown_cfg = dir.path().join("grown.json");
+    std::fs::write(&grown_cfg, serde_json::to_string(&grown)?)?;
+    let study_cfg = StudyConfig::load(&grown_cfg)?;
+    let fresh = dir.path().join("fresh");
+    let done = study::import::import(&fresh, &study_cfg, &report)?;
+    assert_eq!(done.arms, vec!["k0".to_string()]);
+    assert!(done
+        .skipped
+        .iter()
+        .any(|(n, why)| n == "k4" && why.contains("differently")));
+    let plan = study::dry_run(&grown_cfg, &fresh)?;
+    assert!(plan.contains("k0 (K=0): imported"), "{plan}");
+
+    let n = calls(dir.path()).len();
+    let err = format!(
+        "{:#}",
+        study::run(&exe, &grown_cfg, &fresh, 1).err().unwrap()
+    );
+    assert!(
+        err.contains("k0_at_k1") && err.contains("imported from a report"),
+        "{err}"
+    );
+    let c = &calls(dir.path())[n..];
+    assert!(c.iter().all(|l| !l.contains("arms/k0/")), "{c:#?}");
+    assert_eq!(c.iter().filter(|l| l.starts_with("train")).count(), 2);
+    let r = study::write_report(&fresh, &study_cfg, None)?.report;
+    let arm = |n: &str| r.arms.iter().find(|a| a.name == n).unwrap();
+    let old = earlier.arms.iter().find(|a| a.name == "k0").unwrap();
+    assert!(arm("k0").imported && !arm("k1").imported);
+    assert_eq!(arm("k0").episodes, old.episodes);
+    assert_eq!(arm("k0").train_s, old.train_s);
+    // New arms pair with the imported one over the same episodes.
+    assert_eq!(arm("k1").paired.as_ref().unwrap().against, "k0");
+    assert_eq!(r.pending, vec!["k0_at_k1".to_string()]);
+    assert!(std::fs::read_to_string(fresh.join("study.md"))?.contains("| k0 * |"));
+
+    // A report of a study with another recipe does not pair: refused with the reason.
+    grown["recipe"]["steps"] = serde_json::json!(7);
+    std::fs::write(&grown_cfg, serde_json::to_string(&grown)?)?;
+    let other = StudyConfig::load(&grown_cfg)?;
+    let err = format!(
+        "{:#}",
+        study::import::import(&dir.path().join("other"), &other, &report).unwrap_err()
+    );
+    assert!(err.contains("`recipe` differs"), "{err}");
     Ok(())
 }

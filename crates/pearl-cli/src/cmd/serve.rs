@@ -5,6 +5,7 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use clap::Args;
+use pearl_model::refine::FutureControl;
 use pearl_model::PearlConfig;
 use pearl_runtime::Policy;
 use pearl_serve::ServerConfig;
@@ -30,6 +31,10 @@ pub struct PolicyArgs {
     /// Refinement rounds K (default: the checkpoint's or the preset's).
     #[arg(long)]
     pub k: Option<usize>,
+    /// What the FutureEncoder reads at inference, overriding the checkpoint's: `imagined`,
+    /// `shuffled` (an earlier query's imagined future at batch 1) or `zeros` (an ablation).
+    #[arg(long, value_name = "CONTROL")]
+    pub future_control: Option<String>,
     #[command(flatten)]
     pub device: DeviceArg,
 }
@@ -41,7 +46,11 @@ impl PolicyArgs {
     }
 
     fn with_seed_and_k(&self, policy: Policy) -> anyhow::Result<Policy> {
-        let policy = policy.with_seed(self.seed);
+        let mut policy = policy.with_seed(self.seed);
+        if let Some(c) = &self.future_control {
+            policy =
+                policy.with_future_control(FutureControl::parse(c).context("--future-control")?);
+        }
         match self.k {
             Some(k) => policy.with_k(k).context("--k"),
             None => Ok(policy),

@@ -24,6 +24,12 @@ pub struct StudyArgs {
     /// List every command the study would still run, with a rough wall time; run nothing.
     #[arg(long, conflicts_with = "report_only")]
     pub dry_run: bool,
+    /// Take the results of arms this study's report (`study.json`, e.g. the committed
+    /// `docs/figures/study_metaworld.json`) holds, so only the others run here. Arms are taken only
+    /// when data, world model, recipe, tasks, episodes and sim seed agree and the arm is
+    /// specified identically; the rest run as usual.
+    #[arg(long = "import", value_name = "REPORT", conflicts_with = "dry_run")]
+    pub import: Option<PathBuf>,
     /// Timed queries per K of the latency table.
     #[arg(long, default_value_t = 20)]
     pub bench_iters: usize,
@@ -33,6 +39,19 @@ pub fn run(a: StudyArgs) -> anyhow::Result<()> {
     if a.dry_run {
         print!("{}", pearl_train::study::dry_run(&a.config, &a.out)?);
         return Ok(());
+    }
+    if let Some(report) = &a.import {
+        let study = pearl_train::study::StudyConfig::load(&a.config)?;
+        let done = pearl_train::study::import::import(&a.out, &study, report)?;
+        eprintln!(
+            "imported {} arm(s) from {}: {}",
+            done.arms.len(),
+            report.display(),
+            done.arms.join(", ")
+        );
+        for (name, why) in &done.skipped {
+            eprintln!("  not imported: {name} ({why})");
+        }
     }
     let outputs = if a.report_only {
         let study = pearl_train::study::StudyConfig::load(&a.config)?;

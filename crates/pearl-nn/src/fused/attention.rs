@@ -5,7 +5,8 @@
 //! the composite (scale, two matmuls with transposed copies, broadcast mask add, composite
 //! softmax) materialises several (B, H, Tq, Tk) temporaries and its backward more; here the
 //! attention matrix lives only per (batch, head) in scratch and the backward recomputes it
-//! (flash-attention style) instead of storing it.
+//! (flash-attention style) instead of storing it. The products are GEMMs per head (the `gemm`
+//! crate, which candle's CPU matmul also uses); only mask, softmax and its backward are loops.
 
 use candle_core::{CustomOp3, Layout, Result, Storage, Tensor, D};
 
@@ -51,7 +52,7 @@ fn plan(
     mask: Option<&Tensor>,
     scale: f64,
 ) -> Result<Option<Attention>> {
-    if !supported(&[q, k, v]) || q.rank() != 4 || k.rank() != 4 || v.rank() != 4 {
+    if !supported("attention", &[q, k, v]) || q.rank() != 4 || k.rank() != 4 || v.rank() != 4 {
         return Ok(None);
     }
     let (b, h, tq, dh) = q.dims4()?;
@@ -199,31 +200,71 @@ impl Attention {
     }
 }
 
-/// Attention probabilities of query row `i` of head `(bi, hi)` into `p` (length Tk), with
-/// the scores in `s`.
-#[inline]
-fn probs<T: Real>(
-    pb: &Qkv<T>,
-    qi: &[T],
-    kb: &[T],
-    (bi, hi, i): (usize, usize, usize),
-    s: &mut [T],
-    p: &mut [T],
+/// `dst (m x n) = alpha * op(a) op(b)` for row-major slices, where `op(a)` is `a` (m x k) or,
+/// with `at`, the transpose of a stored (k x m); likewise `op(b)` is (k x n) or the transpose of a
+/// stored (n x k). One single-threaded GEMM (the `gemm` crate candle's CPU matmul uses); the
+/// callers parallelise over heads.
+#[allow(clippy::too_many_arguments)]
+fn gemm_rm<T: Real>(
+    dst: &mut [T],
+    (m, n, k): (usize, usize, usize),
+    a: &[T],
+    at: bool,
+    b: &[T],
+    bt: bool,
+    alpha: T,
 ) {
-    let dm = pb.dm;
-    for j in 0..dm.tk {
-        let kj = &kb[j * dm.dh..(j + 1) * dm.dh];
-        let mut dot = T::zero();
-        for e in 0..dm.dh {
-            dot += qi[e] * kj[e];
-        }
-        let mut v = dot * pb.scale;
-        if let Some(st) = pb.ms {
-            v += pb.mask[bi * st[0] + hi * st[1] + i * st[2] + j * st[3]];
-        }
-        s[j] = v;
+    assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
+    if m == 0 || n == 0 {
+        return;
     }
-    softmax_row(s, p);
+    let (a_cs, a_rs) = if at { (m as isize, 1) } else { (1, k as isize) };
+    let (b_cs, b_rs) = if bt { (k as isize, 1) } else { (1, n as isize) };
+    // SAFETY: the asserts above keep every index of the m x n destination and the m x k / k x n
+    // operands (under the strides chosen for their storage) inside the slices; `T` is f32 or f64.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            a_cs,
+            a_rs,
+            b.as_ptr(),
+            b_cs,
+            b_rs,
+            T::zero(),
+            alpha,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// The attention probabilities `P = softmax(Q K^T * scale + mask)` (Tq x Tk) of head `bh`.
+fn head_probs<T: Real>(pb: &Qkv<T>, bh: usize, qb: &[T], kb: &[T]) -> Vec<T> {
+    let dm = pb.dm;
+    let (bi, hi) = (bh / dm.h, bh % dm.h);
+    let mut s = vec![T::zero(); dm.tq * dm.tk];
+    gemm_rm(&mut s, (dm.tq, dm.tk, dm.dh), qb, false, kb, true, pb.scale);
+    let mut p = vec![T::zero(); dm.tq * dm.tk];
+    for i in 0..dm.tq {
+        let si = &mut s[i * dm.tk..(i + 1) * dm.tk];
+        if let Some(st) = pb.ms {
+            let base = bi * st[0] + hi * st[1] + i * st[2];
+            for (j, x) in si.iter_mut().enumerate() {
+                *x += pb.mask[base + j * st[3]];
+            }
+        }
+        softmax_row(si, &mut p[i * dm.tk..(i + 1) * dm.tk]);
+    }
+    p
 }
 
 fn fwd<T: Real>(pb: &Qkv<T>) -> Vec<T> {
@@ -231,69 +272,51 @@ fn fwd<T: Real>(pb: &Qkv<T>) -> Vec<T> {
     let (nq, nk, nv) = dm.per_head();
     let row = dm.tq * dm.dv;
     rows(dm.b * dm.h * row, row, |bh, o| {
-        let (bi, hi) = (bh / dm.h, bh % dm.h);
         let (qb, kb, vb) = (head(q, bh, nq), head(k, bh, nk), head(v, bh, nv));
-        let mut s = vec![T::zero(); dm.tk];
-        let mut p = vec![T::zero(); dm.tk];
-        for i in 0..dm.tq {
-            let qi = &qb[i * dm.dh..(i + 1) * dm.dh];
-            probs(pb, qi, kb, (bi, hi, i), &mut s, &mut p);
-            let oi = &mut o[i * dm.dv..(i + 1) * dm.dv];
-            for j in 0..dm.tk {
-                let vj = &vb[j * dm.dv..(j + 1) * dm.dv];
-                for e in 0..dm.dv {
-                    oi[e] += p[j] * vj[e];
-                }
-            }
-        }
+        let p = head_probs(pb, bh, qb, kb);
+        gemm_rm(o, (dm.tq, dm.dv, dm.tk), &p, false, vb, false, T::one());
     })
 }
 
-/// Packed `[dq, dk, dv]` under the output gradient `g`.
+/// Packed `[dq, dk, dv]` under the output gradient `g` (P recomputed per head):
+/// dV = P^T G, dP = G V^T, dS = P * (dP - rowsum(P * dP)), dQ = scale dS K, dK = scale dS^T Q.
 fn bwd<T: Real>(pb: &Qkv<T>, g: &[T]) -> Vec<T> {
     let (dm, q, k, v, scale) = (pb.dm, pb.q, pb.k, pb.v, pb.scale);
     let (nq, nk, nv) = dm.per_head();
     let row = nq + nk + nv;
     let bh_n = dm.b * dm.h;
     let tmp = rows(bh_n * row, row, |bh, o| {
-        let (bi, hi) = (bh / dm.h, bh % dm.h);
         let (qb, kb, vb) = (head(q, bh, nq), head(k, bh, nk), head(v, bh, nv));
         let gb = head(g, bh, dm.tq * dm.dv);
         let (dq, rest) = o.split_at_mut(nq);
         let (dk, dvv) = rest.split_at_mut(nk);
-        let mut s = vec![T::zero(); dm.tk];
-        let mut p = vec![T::zero(); dm.tk];
-        let mut ds = vec![T::zero(); dm.tk];
+        let p = head_probs(pb, bh, qb, kb);
+        gemm_rm(dvv, (dm.tk, dm.dv, dm.tq), &p, true, gb, false, T::one());
+        let mut ds = vec![T::zero(); dm.tq * dm.tk];
+        gemm_rm(
+            &mut ds,
+            (dm.tq, dm.tk, dm.dv),
+            gb,
+            false,
+            vb,
+            true,
+            T::one(),
+        );
         for i in 0..dm.tq {
-            let qi = &qb[i * dm.dh..(i + 1) * dm.dh];
-            let gi = &gb[i * dm.dv..(i + 1) * dm.dv];
-            probs(pb, qi, kb, (bi, hi, i), &mut s, &mut p);
-            // dP_ij = g_i . v_j ; D_i = sum_j P_ij dP_ij
+            let (pi, dsi) = (
+                &p[i * dm.tk..(i + 1) * dm.tk],
+                &mut ds[i * dm.tk..(i + 1) * dm.tk],
+            );
             let mut di = T::zero();
             for j in 0..dm.tk {
-                let vj = &vb[j * dm.dv..(j + 1) * dm.dv];
-                let mut dp = T::zero();
-                for e in 0..dm.dv {
-                    dp += gi[e] * vj[e];
-                }
-                ds[j] = dp;
-                di += p[j] * dp;
+                di += pi[j] * dsi[j];
             }
-            let dqi = &mut dq[i * dm.dh..(i + 1) * dm.dh];
             for j in 0..dm.tk {
-                let dsj = p[j] * (ds[j] - di) * scale;
-                let kj = &kb[j * dm.dh..(j + 1) * dm.dh];
-                let dkj = &mut dk[j * dm.dh..(j + 1) * dm.dh];
-                for e in 0..dm.dh {
-                    dqi[e] += dsj * kj[e];
-                    dkj[e] += dsj * qi[e];
-                }
-                let dvj = &mut dvv[j * dm.dv..(j + 1) * dm.dv];
-                for e in 0..dm.dv {
-                    dvj[e] += p[j] * gi[e];
-                }
+                dsi[j] = pi[j] * (dsi[j] - di);
             }
         }
+        gemm_rm(dq, (dm.tq, dm.dh, dm.tk), &ds, false, kb, false, scale);
+        gemm_rm(dk, (dm.tk, dm.dh, dm.tq), &ds, true, qb, false, scale);
     });
     let mut out = vec![T::zero(); bh_n * row];
     for bh in 0..bh_n {

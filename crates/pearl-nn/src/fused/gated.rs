@@ -16,7 +16,7 @@ use super::{for_batches, packed, rows, Real};
 /// `gate * y` with `gate` (B, D) broadcast over the tokens of `y` (B, T, D).
 pub fn gate_mul(y: &Tensor, gate: &Tensor) -> Result<Tensor> {
     fused2(
-        btd_fusable(&[y, gate], y, &[gate])?.then_some(GateMul),
+        btd_fusable("gated", &[y, gate], y, &[gate])?.then_some(GateMul),
         (y, gate),
         || gate_mul_composite(y, gate),
     )
@@ -30,7 +30,8 @@ pub fn gate_mul_composite(y: &Tensor, gate: &Tensor) -> Result<Tensor> {
 /// `x + gate * y` with `gate` (B, D) broadcast over the tokens of `x`, `y` (B, T, D).
 pub fn gated_residual(x: &Tensor, y: &Tensor, gate: &Tensor) -> Result<Tensor> {
     fused3(
-        (btd_fusable(&[x, y, gate], y, &[gate])? && x.dims() == y.dims()).then_some(GatedResidual),
+        (btd_fusable("gated", &[x, y, gate], y, &[gate])? && x.dims() == y.dims())
+            .then_some(GatedResidual),
         (x, y, gate),
         || gated_residual_composite(x, y, gate),
     )

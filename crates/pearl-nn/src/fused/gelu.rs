@@ -14,7 +14,7 @@ use super::{rows, supported, Real};
 /// Exact (erf) GELU; fused on the CPU for f32/f64, candle's `gelu_erf` otherwise.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     fused1(
-        supported(&[x]).then_some(Gelu { kind: Kind::Erf }),
+        supported("gelu", &[x]).then_some(Gelu { kind: Kind::Erf }),
         x,
         || x.gelu_erf(),
     )
@@ -23,7 +23,7 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
 /// tanh-approximated GELU; fused on the CPU for f32/f64, candle's `gelu` otherwise.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
     fused1(
-        supported(&[x]).then_some(Gelu { kind: Kind::Tanh }),
+        supported("gelu", &[x]).then_some(Gelu { kind: Kind::Tanh }),
         x,
         || x.gelu(),
     )

@@ -194,10 +194,15 @@ pub(crate) fn btd_grad(
     Ok(dims)
 }
 
-/// True when `ts` are [`supported`], `x` is a non-empty (B, T, D) and every `per_batch` is
-/// (B, D).
-pub(crate) fn btd_fusable(ts: &[&Tensor], x: &Tensor, per_batch: &[&Tensor]) -> Result<bool> {
-    if !(supported(ts) && x.rank() == 3 && x.elem_count() > 0) {
+/// True when `ts` are [`supported`] for `op`, `x` is a non-empty (B, T, D) and every
+/// `per_batch` is (B, D).
+pub(crate) fn btd_fusable(
+    op: &str,
+    ts: &[&Tensor],
+    x: &Tensor,
+    per_batch: &[&Tensor],
+) -> Result<bool> {
+    if !(supported(op, ts) && x.rank() == 3 && x.elem_count() > 0) {
         return Ok(false);
     }
     let (b, _, d) = x.dims3()?;

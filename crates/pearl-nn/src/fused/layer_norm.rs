@@ -24,7 +24,7 @@ pub fn layer_norm(
     match (weight, bias) {
         (None, None) => layer_norm_no_affine(x, eps),
         (Some(w), Some(b)) => fused3(
-            (supported(&[x, w, b]) && w.dims() == [d] && b.dims() == [d])
+            (supported("layer_norm", &[x, w, b]) && w.dims() == [d] && b.dims() == [d])
                 .then_some(LayerNormAffine { eps }),
             (x, w, b),
             || layer_norm_composite(x, weight, bias, eps),
@@ -35,9 +35,11 @@ pub fn layer_norm(
 
 /// LayerNorm without affine (`elementwise_affine=False`).
 pub fn layer_norm_no_affine(x: &Tensor, eps: f64) -> Result<Tensor> {
-    fused1(supported(&[x]).then_some(LayerNormPlain { eps }), x, || {
-        layer_norm_composite(x, None, None, eps)
-    })
+    fused1(
+        supported("layer_norm", &[x]).then_some(LayerNormPlain { eps }),
+        x,
+        || layer_norm_composite(x, None, None, eps),
+    )
 }
 
 /// The differentiable composite expression (half precision normalised in f32).

@@ -77,11 +77,63 @@ macro_rules! impl_real {
 impl_real!(f32, erf_f32);
 impl_real!(f64, erf_f64);
 
-/// True when every tensor lives on the CPU and all share one dtype, f32 or f64.
-pub(crate) fn supported(ts: &[&Tensor]) -> bool {
+/// The fused ops, by the names `PEARL_FUSED` takes.
+pub const OPS: [&str; 7] = [
+    "attention",
+    "gelu",
+    "layer_norm",
+    "rms_norm",
+    "softmax",
+    "modulate",
+    "gated",
+];
+
+/// The ops fused when `PEARL_FUSED` is unset: those measured faster than their composite
+/// expression in a training step (docs/results.md).
+pub const DEFAULT_OPS: [&str; 7] = OPS;
+
+/// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`
+/// every op; `0` / `off` / `none` none (every wrapper evaluates its composite expression, the
+/// exact pre-fusion numerics); else a comma-separated list of op names. Unknown names are
+/// ignored with a warning. Read once per process; child processes inherit it, so a study keeps
+/// one arithmetic across its arms.
+pub fn enabled(op: &str) -> bool {
+    static OPS_ON: std::sync::OnceLock<Vec<String>> = std::sync::OnceLock::new();
+    OPS_ON
+        .get_or_init(|| parse_ops(std::env::var("PEARL_FUSED").ok().as_deref()))
+        .iter()
+        .any(|o| o == op)
+}
+
+fn parse_ops(var: Option<&str>) -> Vec<String> {
+    let list: Vec<&str> = match var.map(str::trim) {
+        None | Some("") => DEFAULT_OPS.to_vec(),
+        Some("1" | "all" | "on" | "true") => OPS.to_vec(),
+        Some("0" | "off" | "none" | "false") => vec![],
+        Some(names) => names
+            .split(',')
+            .map(str::trim)
+            .filter(|n| {
+                let known = OPS.contains(n);
+                if !known && !n.is_empty() {
+                    tracing::warn!("PEARL_FUSED: unknown op `{n}` (known: {})", OPS.join(", "));
+                }
+                known
+            })
+            .collect(),
+    };
+    list.into_iter().map(str::to_string).collect()
+}
+
+/// True when `op` is [`enabled`], every tensor lives on the CPU and all share one dtype, f32 or
+/// f64.
+pub(crate) fn supported(op: &str, ts: &[&Tensor]) -> bool {
     let Some(first) = ts.first() else {
         return false;
     };
+    if !enabled(op) {
+        return false;
+    }
     let dt = first.dtype();
     matches!(dt, DType::F32 | DType::F64)
         && ts.iter().all(|t| t.device().is_cpu() && t.dtype() == dt)
@@ -212,4 +264,21 @@ pub(crate) fn for_batches<T: Real>(
         .with_min_len(min_len)
         .for_each(|(bi, (o, a))| f(bi, o, a));
     accs
+}
+
+#[cfg(test)]
+mod switch_tests {
+    use super::{parse_ops, DEFAULT_OPS, OPS};
+
+    #[test]
+    fn pearl_fused_selects_ops() {
+        assert_eq!(parse_ops(None), DEFAULT_OPS.map(String::from).to_vec());
+        assert_eq!(parse_ops(Some("1")), OPS.map(String::from).to_vec());
+        assert!(parse_ops(Some("0")).is_empty());
+        assert!(parse_ops(Some("off")).is_empty());
+        assert_eq!(
+            parse_ops(Some("layer_norm, gelu,nonsense")),
+            vec!["layer_norm".to_string(), "gelu".to_string()]
+        );
+    }
 }

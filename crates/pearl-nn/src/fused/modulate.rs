@@ -16,7 +16,7 @@ use super::{for_batches, packed, rows, Real};
 /// `shift`, `scale` are (B, D); the composite expression otherwise.
 pub fn modulate(x: &Tensor, shift: &Tensor, scale: &Tensor) -> Result<Tensor> {
     fused3(
-        btd_fusable(&[x, shift, scale], x, &[shift, scale])?.then_some(Modulate),
+        btd_fusable("modulate", &[x, shift, scale], x, &[shift, scale])?.then_some(Modulate),
         (x, shift, scale),
         || modulate_composite(x, shift, scale),
     )

@@ -13,7 +13,7 @@ use super::{for_rows_acc, packed, rows, supported, Real};
 pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
     let d = x.dim(D::Minus1)?;
     fused2(
-        (supported(&[x, weight]) && weight.dims() == [d]).then_some(RmsNormOp { eps }),
+        (supported("rms_norm", &[x, weight]) && weight.dims() == [d]).then_some(RmsNormOp { eps }),
         (x, weight),
         || rms_norm_composite(x, weight, eps),
     )

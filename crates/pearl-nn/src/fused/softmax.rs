@@ -13,7 +13,7 @@ use super::{rows, supported, Real};
 /// Softmax over the last dim; fused on the CPU for f32/f64, composite otherwise.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     fused1(
-        (supported(&[x]) && x.rank() > 0).then_some(Softmax),
+        (supported("softmax", &[x]) && x.rank() > 0).then_some(Softmax),
         x,
         || softmax_last_dim_composite(x),
     )

@@ -81,6 +81,10 @@ pub struct Arm {
     /// K at evaluation (default: the trained K).
     #[serde(default)]
     pub eval_k: Option<usize>,
+    /// The future the policy reads at evaluation (`imagined`, `shuffled`, `zeros`), overriding
+    /// the trained one: with `from`, how much a trained policy relies on its imagined future.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_future_control: Option<String>,
     /// CRG-PRL on the `from` arm's checkpoint; this arm evaluates the RL checkpoint.
     #[serde(default)]
     pub rl: Option<RlSpec>,
@@ -130,6 +134,13 @@ impl Arm {
         }
         if self.rl.is_some() {
             v.push_str(" + CRG-PRL");
+        }
+        if let Some(c) = self
+            .eval_future_control
+            .as_deref()
+            .filter(|&c| c != self.control())
+        {
+            v.push_str(&format!(" (eval: {c} future)"));
         }
         v
     }
@@ -254,7 +265,10 @@ impl StudyConfig {
                 pearl_model::refine::RefineMemory::parse(m)
                     .with_context(|| format!("arm `{}`", a.name))?;
             }
-            if let Some(c) = &a.future_control {
+            for c in [&a.future_control, &a.eval_future_control]
+                .into_iter()
+                .flatten()
+            {
                 pearl_model::refine::FutureControl::parse(c)
                     .with_context(|| format!("arm `{}`", a.name))?;
             }

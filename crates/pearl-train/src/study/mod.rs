@@ -4,6 +4,7 @@
 //! pooled, paired and drawn ([`report`], [`stats`], [`plot`]).
 
 pub mod config;
+pub mod import;
 pub mod plot;
 pub mod report;
 pub mod run;
@@ -109,7 +110,13 @@ pub fn dry_run(config: &Path, out: &Path) -> anyhow::Result<String> {
     let mut total = 0.0;
     for arm in &study.arms {
         let steps = run::pending_steps(out, &study, arm);
-        let status = if steps.is_empty() { "done" } else { "to run" };
+        let status = if run::arm_paths(out, &study, arm).imported.is_file() {
+            "imported"
+        } else if steps.is_empty() {
+            "done"
+        } else {
+            "to run"
+        };
         text.push_str(&format!("{} ({}): {status}\n", arm.name, arm.variant(h0)));
         for s in &steps {
             total += s.estimate_min;

@@ -14,6 +14,9 @@ fn family(variant: &str) -> String {
     if let Some(base) = variant.strip_suffix(" + CRG-PRL") {
         return format!("{} + CRG-PRL", family(base));
     }
+    if let Some((base, eval)) = variant.split_once(" (eval: ") {
+        return format!("{} (eval: {eval}", family(base));
+    }
     let rest = variant.split_once(", ").map(|(_, r)| r).unwrap_or("");
     let eval = variant.contains("(eval K=");
     match (eval, rest.is_empty()) {
@@ -107,5 +110,9 @@ mod tests {
         assert_eq!(super::family("K=4, H=20"), "H=20");
         assert_eq!(super::family("K=4 (eval K=0)"), "K=4 checkpoint at other K");
         assert_eq!(super::family("K=4 + CRG-PRL"), "method + CRG-PRL");
+        assert_eq!(
+            super::family("K=4 (eval: zeros future)"),
+            "method (eval: zeros future)"
+        );
     }
 }

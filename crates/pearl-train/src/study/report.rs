@@ -4,15 +4,16 @@
 use std::collections::BTreeMap;
 use std::path::Path;
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use super::config::StudyConfig;
+use super::import::imported_result;
 use super::run::{arm_paths, evaluated};
 use super::stats::{mean_se, paired, wilson95, PairedDiff};
 use crate::metrics::{read_metrics, METRICS_FILE};
 
 /// The last validation row's diagnostics of a training run.
-#[derive(Clone, Debug, Default, Serialize)]
+#[derive(Clone, Debug, Default, Serialize, Deserialize)]
 pub struct TrainDiagnostics {
     pub step: u64,
     pub val_loss: Option<f64>,
@@ -23,7 +24,7 @@ pub struct TrainDiagnostics {
     pub beta: Option<f64>,
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct Paired {
     pub against: String,
     #[serde(flatten)]
@@ -32,7 +33,7 @@ pub struct Paired {
 
 /// `pearl rl-score` of a CRG-PRL arm's checkpoint against its SFT start, over the same
 /// held-out samples and seeds: the scorer's reward of each policy's own final plan.
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct RlScoreDiff {
     pub samples: usize,
     pub rl_mean: f64,
@@ -71,7 +72,7 @@ fn rl_score_diff(rl: &Path, sft: &Path) -> Option<RlScoreDiff> {
     })
 }
 
-#[derive(Clone, Debug, Serialize)]
+#[derive(Clone, Debug, Serialize, Deserialize)]
 pub struct ArmResult {
     pub name: String,
     pub variant: String,
@@ -94,6 +95,9 @@ pub struct ArmResult {
     pub eval_s: Option<f64>,
     pub paired: Option<Paired>,
     pub rl_score: Option<RlScoreDiff>,
+    /// Taken from an earlier report (`pearl study --import`), not run in this directory.
+    #[serde(default)]
+    pub imported: bool,
 }
 
 /// Arms of one variant pooled over their seeds.
@@ -192,7 +196,10 @@ pub fn collect(
     for arm in &study.arms {
         let p = arm_paths(out, study, arm);
         if !evaluated(study, &p) {
-            pending.push(arm.name.clone());
+            match imported_result(&p.imported) {
+                Some(r) => arms.push(r),
+                None => pending.push(arm.name.clone()),
+            }
             continue;
         }
         let v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&p.eval_json)?)?;
@@ -222,6 +229,7 @@ pub fn collect(
                 .rl
                 .as_ref()
                 .and_then(|_| rl_score_diff(&p.rl_score, &p.rl_score_sft)),
+            imported: false,
         });
     }
     for i in 0..arms.len() {
@@ -321,8 +329,9 @@ impl StudyReport {
             };
             let t = a.train.clone().unwrap_or_default();
             md.push_str(&format!(
-                "| {} | {} | {} | {}/{} = {:.2} | [{:.2}, {:.2}] | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {}{} | {} | {} | {}/{} = {:.2} | [{:.2}, {:.2}] | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 a.name,
+                if a.imported { " *" } else { "" },
                 a.variant,
                 a.seed,
                 a.successes,
@@ -340,6 +349,9 @@ impl StudyReport {
                 minutes(a.train_s),
                 minutes(a.eval_s),
             ));
+        }
+        if self.arms.iter().any(|a| a.imported) {
+            md.push_str("\n\\* imported from an earlier report of this study (`pearl study --import`): trained and evaluated there with the same data, world model, recipe and episodes.\n");
         }
         let rl: Vec<&ArmResult> = self.arms.iter().filter(|a| a.rl_score.is_some()).collect();
         if !rl.is_empty() {

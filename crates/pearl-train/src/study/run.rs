@@ -29,6 +29,8 @@ pub struct ArmPaths {
     /// `pearl rl-score` of the RL checkpoint and of the SFT one it started from.
     pub rl_score: PathBuf,
     pub rl_score_sft: PathBuf,
+    /// The arm's result taken from an earlier report (`pearl study --import`).
+    pub imported: PathBuf,
 }
 
 pub fn arm_paths(out: &Path, study: &StudyConfig, arm: &Arm) -> ArmPaths {
@@ -51,6 +53,7 @@ pub fn arm_paths(out: &Path, study: &StudyConfig, arm: &Arm) -> ArmPaths {
         eval: dir.join("eval"),
         eval_json: dir.join("eval").join("eval_metaworld.json"),
         timing: dir.join("timing.json"),
+        imported: dir.join("imported.json"),
         dir,
     }
 }
@@ -83,11 +86,12 @@ pub fn ready_to_evaluate(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> bo
             .is_none_or(|rl| checkpoint_step(&paths.rl) >= rl.steps)
 }
 
-/// Nothing left to run for this arm.
+/// Nothing left to run for this arm (also when its result was imported).
 pub fn complete(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> bool {
-    ready_to_evaluate(study, arm, paths)
-        && evaluated(study, paths)
-        && (arm.rl.is_none() || paths.rl_score.is_file() && paths.rl_score_sft.is_file())
+    paths.imported.is_file()
+        || ready_to_evaluate(study, arm, paths)
+            && evaluated(study, paths)
+            && (arm.rl.is_none() || paths.rl_score.is_file() && paths.rl_score_sft.is_file())
 }
 
 /// An evaluation is done when its results hold every task's episodes.
@@ -249,7 +253,7 @@ fn rl_score_args(study: &StudyConfig, rl: &RlSpec, checkpoint: &Path, setup: &Pa
 }
 
 fn eval_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
-    vec![
+    let mut a: Vec<String> = vec![
         "eval".into(),
         "--checkpoint".into(),
         paths.policy.display().to_string(),
@@ -269,7 +273,11 @@ fn eval_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
         paths.eval.display().to_string(),
         "--port".into(),
         "0".into(),
-    ]
+    ];
+    if let Some(c) = &arm.eval_future_control {
+        a.extend(["--future-control".into(), c.clone()]);
+    }
+    a
 }
 
 /// One child command an arm still needs.
@@ -289,6 +297,9 @@ pub struct Step {
 pub fn pending_steps(out: &Path, study: &StudyConfig, arm: &Arm) -> Vec<Step> {
     let paths = arm_paths(out, study, arm);
     let mut steps = vec![];
+    if complete(study, arm, &paths) {
+        return steps;
+    }
     if arm.from.is_none() && !trained(study, &paths) {
         // Measured here (quickstart recipe, 1 thread, another arm on the other core):
         // 14 min per 1000 steps at K = 0, 47 at K = 4.
@@ -352,6 +363,19 @@ pub fn pending_steps(out: &Path, study: &StudyConfig, arm: &Arm) -> Vec<Step> {
 fn run_arm(exe: &Path, out: &Path, study: &StudyConfig, arm: &Arm) -> anyhow::Result<()> {
     let paths = arm_paths(out, study, arm);
     std::fs::create_dir_all(&paths.dir)?;
+    let source = study.trained_arm(arm);
+    let source_paths = arm_paths(out, study, source);
+    if source.name != arm.name && source_paths.imported.is_file() && !trained(study, &source_paths)
+    {
+        anyhow::bail!(
+            "arm {} evaluates arm {}'s checkpoint, but {} was imported from a report and has no \
+             checkpoint here; delete {} to train it",
+            arm.name,
+            source.name,
+            source.name,
+            source_paths.imported.display()
+        );
+    }
     for step in pending_steps(out, study, arm) {
         let t = Instant::now();
         run_child(exe, &step.args, &step.log, step.stdout_to.as_deref())?;

@@ -1,7 +1,7 @@
 //! Success-rate statistics of the study: Wilson intervals and paired differences over the same
 //! episodes.
 
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 /// 95 % Wilson score interval of `s` successes in `n` trials ((0, 1) when n = 0).
 pub fn wilson95(s: u64, n: u64) -> (f64, f64) {
@@ -17,7 +17,7 @@ pub fn wilson95(s: u64, n: u64) -> (f64, f64) {
 }
 
 /// `a - b` over paired episodes (the same task and episode index under the same sim seed).
-#[derive(Clone, Debug, PartialEq, Serialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct PairedDiff {
     pub pairs: usize,
     /// Mean of `a_i - b_i` (the difference of the success rates).
