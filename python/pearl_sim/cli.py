@@ -1,4 +1,4 @@
-"""`pearl-sim` command line: record-metaworld, eval-metaworld, eval-libero."""
+"""`pearl-sim` command line: record-metaworld, record-libero, eval-metaworld, eval-libero."""
 
 from __future__ import annotations
 
@@ -37,6 +37,20 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--action-noise", type=float, default=0.0, help="Gaussian std added to expert actions (seeded)")
     r.add_argument("--out", required=True, type=Path)
     r.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+
+    rl = sub.add_parser("record-libero", help="record scripted LIBERO-Object demonstrations as a LeRobot v3.0 dataset")
+    rl.add_argument("--suite", default="libero_object", help="LIBERO suite (libero_object)")
+    rl.add_argument("--tasks", default=None, help="task ids: a range 0-9, a list 0,3,5 or both (default: all)")
+    rl.add_argument("--episodes", type=int, default=20, help="successful episodes to keep per task")
+    rl.add_argument("--seed", type=int, default=0, help="attempt a resets with env.seed(seed * 100003 + a)")
+    rl.add_argument("--image-size", type=int, default=64, help="stored image size (rendered at 256, rotated, resized)")
+    rl.add_argument("--max-steps", type=int, default=None, help="steps per episode after the 10 no-ops (default: OFT's budget, 280)")
+    rl.add_argument("--post-success-steps", type=int, default=10, help="steps recorded after the first success")
+    rl.add_argument("--max-attempts-factor", type=float, default=2.0, help="give up on a task after factor x episodes attempts")
+    rl.add_argument("--action-noise", type=float, default=0.0, help="Gaussian std added to the expert's xyz actions (seeded)")
+    rl.add_argument("--full-render", action="store_true", help="keep MuJoCo anti-aliasing and reflections (slower)")
+    rl.add_argument("--out", required=True, type=Path)
+    rl.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
     e = sub.add_parser("eval-metaworld", help="evaluate a policy server on Meta-World v3")
     e.add_argument("--host", default="127.0.0.1")
@@ -84,6 +98,20 @@ def main(argv: list[str] | None = None) -> int:
             for t, r in rep["tasks"].items():
                 print(f"{t}: kept {r['kept']}/{r['attempts']} attempts, mean length {r['mean_length']}, "
                       f"{r['steps_per_s']:.1f} steps/s")
+        elif args.cmd == "record-libero":
+            from .record_libero import record as record_libero
+
+            rep = record_libero(args.suite, args.tasks, args.episodes, args.seed, args.image_size, args.out,
+                                max_steps=args.max_steps, post_success_steps=args.post_success_steps,
+                                max_attempts_factor=args.max_attempts_factor, action_noise=args.action_noise,
+                                fast_render=not args.full_render, overwrite=args.overwrite)
+            print(json.dumps(rep, indent=1))
+            for t, r in rep["tasks"].items():
+                print(f"task {t}: kept {r['kept']}/{rep['episodes_per_task']} ({r['successes']}/{r['attempts']} attempts "
+                      f"succeeded), mean length {r['mean_length']}, {r['steps_per_s']:.1f} steps/s", file=sys.stderr)
+            if rep["incomplete_tasks"]:
+                print(f"warning: tasks {rep['incomplete_tasks']} got fewer than {rep['episodes_per_task']} episodes",
+                      file=sys.stderr)
         elif args.cmd == "eval-metaworld":
             from .eval_metaworld import evaluate
 
