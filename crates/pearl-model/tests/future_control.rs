@@ -98,16 +98,22 @@ fn controls_change_the_actions_and_nothing_before_the_future() -> anyhow::Result
         cfg.backbone.llm.num_hidden_layers = 1;
         cfg.refine.future_control = control;
         let store = ParamStore::new(0, trainable_sft);
-        let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
-        // RefineNet's output projection starts at zero (the near-identity start); give it
-        // weights so that what it reads reaches the plan.
+        // A first build creates the parameters; the policy is built again after the edit below
+        // (layers may keep their own copies of a weight).
+        PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+        // RefineNet and the action head start at the near-identity (zero output projections);
+        // give every zero-initialised weight values so that the future reaches the actions.
         let mut rng = Rng::new(3);
-        for (_, v) in store.vars_where(|n| n.contains("refine_net.out_proj")) {
+        for (_, v) in store.vars() {
+            if v.abs()?.max_all()?.to_scalar::<f32>()? != 0.0 {
+                continue;
+            }
             let t = Tensor::new(rng.normal_vec(v.elem_count()), &Device::Cpu)?
                 .reshape(v.shape())?
                 .affine(0.1, 0.0)?;
             v.set(&t)?;
         }
+        let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
         let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
         let opts = ForwardOptions {
             k,

@@ -51,7 +51,11 @@ pub fn check_var(
         };
         let num = (f(eps)? - f(-eps)?) / (2.0 * eps);
         let a = g[idx];
-        let rel = (a - num).abs() / a.abs().max(num.abs()).max(1e-6);
+        // The floor is the finite differences' own noise: a loss of order 1 in f64 differenced
+        // at eps 1e-6 is exact to ~1e-10, so a gradient that is zero in exact arithmetic (a key
+        // bias under softmax) reads as +-1e-10 numerically, which a 1e-6 floor would call a
+        // 1e-4 relative error.
+        let rel = (a - num).abs() / a.abs().max(num.abs()).max(1e-5);
         worst = worst.max(rel);
         analytic.push(a);
         numeric.push(num);
