@@ -25,7 +25,7 @@ pub struct StudyOutputs {
     pub report: StudyReport,
 }
 
-/// Latency per K at batch 1 on the first trained K = 4 method arm's checkpoint, cached in
+/// Latency per K at batch 1 on the first K = 4 method arm with a checkpoint here, cached in
 /// `OUT/latency.json`. Measured only with `measure` set (timings want an otherwise idle
 /// machine: `run` measures after its last arm, `--report-only` only with `--bench`); else the
 /// cached rows, if any.
@@ -42,15 +42,17 @@ fn latency(
             .and_then(|t| serde_json::from_str(&t).ok())
             .unwrap_or_default());
     }
-    let Some(arm) = study
+    // The first such arm with a checkpoint here (imported arms have none).
+    let Some(paths) = study
         .arms
         .iter()
-        .find(|a| a.k == 4 && a.from.is_none() && a.is_method() && a.horizon.is_none())
+        .filter(|a| a.k == 4 && a.from.is_none() && a.is_method() && a.horizon.is_none())
+        .map(|a| run::arm_paths(out, study, a))
+        .find(|p| run::trained(study, p))
     else {
         return Ok(vec![]);
     };
-    let paths = run::arm_paths(out, study, arm);
-    if !run::trained(study, &paths) || study.bench_k.is_empty() {
+    if study.bench_k.is_empty() {
         return Ok(vec![]);
     }
     let spec = BenchSpec {
