@@ -80,6 +80,17 @@ def eval_summary(tasks: dict[str, Any], seconds: float, **first: Any) -> dict[st
 # --------------------------------------------------------------------------------------
 
 
+def episode_arrays(images: Sequence[np.ndarray], wrists: Sequence[np.ndarray], states: Sequence[np.ndarray],
+                   actions: Sequence[np.ndarray]) -> dict[str, np.ndarray]:
+    """One recorded episode as the recorders' LeRobot feature arrays (both cameras, state, action)."""
+    return {
+        "observation.images.image": np.stack(images),
+        "observation.images.wrist_image": np.stack(wrists),
+        "observation.state": np.stack(states).astype(np.float32),
+        "action": np.stack(actions).astype(np.float32),
+    }
+
+
 def rotate180(img: np.ndarray) -> np.ndarray:
     """Rotate an HxWxC image by 180 degrees (flip both axes), returned C-contiguous."""
     if img.ndim < 2:

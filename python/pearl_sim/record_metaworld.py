@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import PearlSimError, Progress, write_json
+from .common import PearlSimError, Progress, episode_arrays, write_json
 from .lerobot_writer import LeRobotWriter
 from .metaworld_env import (
     ACTION_NAMES,
@@ -57,13 +57,7 @@ def run_expert_episode(sim: MetaWorldSim, policy, episode: int, max_steps: int, 
             break
         if truncated:
             break
-    data = {
-        "observation.images.image": np.stack(images),
-        "observation.images.wrist_image": np.stack(wrists),
-        "observation.state": np.stack(states).astype(np.float32),
-        "action": np.stack(actions).astype(np.float32),
-    }
-    return data, success_at is not None
+    return episode_arrays(images, wrists, states, actions), success_at is not None
 
 
 def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Path, camera: str = DEFAULT_CAMERA,

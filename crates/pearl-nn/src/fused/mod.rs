@@ -88,8 +88,9 @@ pub const OPS: [&str; 7] = [
     "gated",
 ];
 
-/// The ops fused when `PEARL_FUSED` is unset: those measured faster than their composite
-/// expression in a training step (docs/results.md).
+/// The ops fused when `PEARL_FUSED` is unset: all of them, which together made the SFT step
+/// 0.77x and the K = 4 query 0.87x of the composite expressions (the K = 0 batch-8 query 1.23x;
+/// docs/results.md, "Fused CPU kernels").
 pub const DEFAULT_OPS: [&str; 7] = OPS;
 
 /// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`

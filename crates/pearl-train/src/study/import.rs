@@ -31,23 +31,18 @@ pub struct Imported {
 
 /// The shared settings two studies must agree on for their episodes to pair.
 fn shared_mismatch(a: &StudyConfig, b: &StudyConfig) -> Option<&'static str> {
-    if a.dataset != b.dataset {
-        Some("dataset")
-    } else if a.world_model != b.world_model {
-        Some("world_model")
-    } else if a.preset != b.preset {
-        Some("preset")
-    } else if a.recipe != b.recipe {
-        Some("recipe")
-    } else if a.tasks != b.tasks {
-        Some("tasks")
-    } else if a.episodes != b.episodes {
-        Some("episodes")
-    } else if a.sim_seed != b.sim_seed {
-        Some("sim_seed")
-    } else {
-        None
-    }
+    [
+        ("dataset", a.dataset == b.dataset),
+        ("world_model", a.world_model == b.world_model),
+        ("preset", a.preset == b.preset),
+        ("recipe", a.recipe == b.recipe),
+        ("tasks", a.tasks == b.tasks),
+        ("episodes", a.episodes == b.episodes),
+        ("sim_seed", a.sim_seed == b.sim_seed),
+    ]
+    .into_iter()
+    .find(|&(_, same)| !same)
+    .map(|(field, _)| field)
 }
 
 /// Write `OUT/arms/<name>/imported.json` for every arm of `study` that `report` finished and
