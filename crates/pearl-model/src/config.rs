@@ -70,6 +70,10 @@ pub struct PearlConfig {
 
 pub const PRESETS: [&str; 2] = ["openvla-7b", "small"];
 
+/// OpenVLA-OFT's LIBERO proprio: eef position (3) + axis-angle of the eef quaternion (3) +
+/// gripper qpos (2), what its LIBERO client sends as `observation/state`.
+pub const LIBERO_STATE_DIM: usize = 8;
+
 fn default_cameras() -> Vec<String> {
     vec![
         "observation.images.image".into(),
@@ -78,7 +82,13 @@ fn default_cameras() -> Vec<String> {
 }
 
 impl PearlConfig {
-    /// The paper: OpenVLA-7B + UWM + SDXL VAE, 224 px, 8 x 7-D proprio, K = 4, H = 8, 7-D actions.
+    /// The paper: OpenVLA-7B + UWM + SDXL VAE, 224 px, 8-step proprio, K = 4, H = 8, 7-D actions.
+    ///
+    /// The proprio state is OpenVLA-OFT's 8-D LIBERO state as its client sends it (eef position 3,
+    /// axis-angle 3, gripper qpos 2), not Table 9's "7-D": the proprio encoder trains from
+    /// scratch, so nothing pretrained fixes its input width, and taking the client's vector
+    /// unchanged means no mapping can disagree between training data and serving
+    /// (docs/architecture.md, "Proprio state").
     pub fn openvla_7b() -> Self {
         Self {
             preset: "openvla-7b".into(),
@@ -86,7 +96,7 @@ impl PearlConfig {
             cameras: default_cameras(),
             backbone: PrismaticConfig::paper(),
             proprio: ProprioConfig {
-                state_dim: 7,
+                state_dim: LIBERO_STATE_DIM,
                 history: 8,
                 width: 256,
                 layers: 1,
@@ -116,7 +126,7 @@ impl PearlConfig {
             cameras: default_cameras(),
             backbone: PrismaticConfig::small(),
             proprio: ProprioConfig {
-                state_dim: 8,
+                state_dim: LIBERO_STATE_DIM,
                 history: 8,
                 width: 64,
                 layers: 1,

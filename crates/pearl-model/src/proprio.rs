@@ -10,8 +10,9 @@ use serde::{Deserialize, Serialize};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct ProprioConfig {
-    /// State dimension (LIBERO 8 per OFT's eef pos + axis-angle + gripper; paper Table 9 says
-    /// "7-D"; Meta-World 4). Set from the dataset when training.
+    /// State dimension (LIBERO 8 per OFT's eef pos + axis-angle + gripper, for both presets;
+    /// paper Table 9 says "7-D", see `PearlConfig::openvla_7b`; Meta-World 4). Set from the
+    /// dataset when training.
     pub state_dim: usize,
     /// History length P (Table 9: 8 steps).
     pub history: usize,
