@@ -155,8 +155,14 @@ impl Linear {
     }
 }
 
-/// `x @ w^T` for inputs of any rank (flattened to 2-D so the matmul is a single GEMM).
+/// `x @ w^T` for inputs of any rank: the fused GEMM of [`crate::fused::linear`] where it
+/// applies (`PEARL_FUSED`), else [`matmul_t_composite`].
 pub fn matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
+    crate::fused::linear(x, w, None)
+}
+
+/// `x @ w^T` for inputs of any rank (flattened to 2-D so the matmul is a single candle GEMM).
+pub fn matmul_t_composite(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let dims = x.dims();
     let d_in = *dims.last().unwrap_or(&1);
     let rows = x.elem_count() / d_in.max(1);
@@ -225,7 +231,9 @@ pub fn uniform_bias(n: usize, fan_in: usize, vb: &VarBuilder) -> Result<Tensor> 
 }
 
 /// `x @ w^T` (any rank, flattened to 2-D) with the input-only backward when it applies:
-/// CPU, f32/f64, `w` not a `Var`, `x` tracked by autograd. Otherwise `pearl_nn`'s `matmul_t`.
+/// CPU, f32/f64, `w` not a `Var`, `x` tracked by autograd. Otherwise [`matmul_t_composite`].
+/// The composite path of [`crate::fused::linear`] (the fused op skips frozen weight gradients
+/// itself).
 pub fn frozen_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
     let fits = matches!(x.device(), Device::Cpu)
         && matches!(x.dtype(), DType::F32 | DType::F64)
@@ -234,7 +242,7 @@ pub fn frozen_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
         && !w.track_op()
         && x.track_op();
     if !fits {
-        return matmul_t(x, w);
+        return matmul_t_composite(x, w);
     }
     let dims = x.dims();
     let d_in = *dims.last().unwrap_or(&1);
@@ -252,11 +260,11 @@ pub fn frozen_matmul_t(x: &Tensor, w: &Tensor) -> Result<Tensor> {
 
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let mut y = frozen_matmul_t(x, &self.weight)?;
-        if let Some(l) = &self.lora {
-            let low = matmul_t(&matmul_t(x, &l.a)?, &l.b)?;
-            y = (y + (low * l.scale)?)?;
-        }
+        let Some(l) = &self.lora else {
+            return crate::fused::linear(x, &self.weight, self.bias.as_ref());
+        };
+        let low = matmul_t(&matmul_t(x, &l.a)?, &l.b)?;
+        let y = (crate::fused::linear(x, &self.weight, None)? + (low * l.scale)?)?;
         match &self.bias {
             Some(b) => y.broadcast_add(b),
             None => Ok(y),

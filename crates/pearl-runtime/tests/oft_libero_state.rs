@@ -58,10 +58,10 @@ fn a_7d_state_is_refused_naming_both_sizes() -> anyhow::Result<()> {
     let lim = ParseLimits {
         max_image_side: 1024,
     };
-    let err = parse_request(&oft_libero_request(&[0.0; 7])?, &meta, lim)
-        .err()
-        .expect("a 7-D state must be refused")
-        .to_string();
+    let Err(err) = parse_request(&oft_libero_request(&[0.0; 7])?, &meta, lim) else {
+        panic!("a 7-D state must be refused");
+    };
+    let err = err.to_string();
     assert!(err.contains("[8]") && err.contains("[7]"), "{err}");
     Ok(())
 }

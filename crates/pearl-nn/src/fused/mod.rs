@@ -17,10 +17,12 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod attention;
+mod erf;
 pub mod gated;
 pub mod gelu;
 mod kernel;
 pub mod layer_norm;
+pub mod linear;
 pub mod modulate;
 pub mod rms_norm;
 pub mod softmax;
@@ -29,6 +31,7 @@ pub use attention::{attention, attention_composite};
 pub use gated::{gate_mul, gate_mul_composite, gated_residual, gated_residual_composite};
 pub use gelu::{gelu_erf, gelu_tanh};
 pub use layer_norm::{layer_norm, layer_norm_composite, layer_norm_no_affine};
+pub use linear::{linear, linear_composite};
 pub use modulate::{modulate, modulate_composite};
 pub use rms_norm::{rms_norm, rms_norm_composite};
 pub use softmax::{softmax_last_dim, softmax_last_dim_composite};
@@ -49,7 +52,7 @@ pub(crate) trait Real: WithDType {
 }
 
 macro_rules! impl_real {
-    ($t:ident, $erf:ident) => {
+    ($t:ident, $erf:path) => {
         impl Real for $t {
             #[inline(always)]
             fn sqrt(self) -> Self {
@@ -65,7 +68,7 @@ macro_rules! impl_real {
             }
             #[inline(always)]
             fn erf(self) -> Self {
-                candle_core::cpu::erf::$erf(self)
+                $erf(self)
             }
             #[inline(always)]
             fn maxf(self, other: Self) -> Self {
@@ -74,11 +77,12 @@ macro_rules! impl_real {
         }
     };
 }
-impl_real!(f32, erf_f32);
-impl_real!(f64, erf_f64);
+// f32 uses the vectorisable rational erf; f64 (the finite-difference checks) libm's exact one.
+impl_real!(f32, erf::erf_f32);
+impl_real!(f64, candle_core::cpu::erf::erf_f64);
 
 /// The fused ops, by the names `PEARL_FUSED` takes.
-pub const OPS: [&str; 7] = [
+pub const OPS: [&str; 8] = [
     "attention",
     "gelu",
     "layer_norm",
@@ -86,12 +90,13 @@ pub const OPS: [&str; 7] = [
     "softmax",
     "modulate",
     "gated",
+    "linear",
 ];
 
 /// The ops fused when `PEARL_FUSED` is unset: all of them, which together made the SFT step
 /// 0.77x and the K = 4 query 0.87x of the composite expressions (the K = 0 batch-8 query 1.23x;
 /// docs/results.md, "Fused CPU kernels").
-pub const DEFAULT_OPS: [&str; 7] = OPS;
+pub const DEFAULT_OPS: [&str; 8] = OPS;
 
 /// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`
 /// every op; `0` / `off` / `none` none (every wrapper evaluates its composite expression, the
