@@ -118,7 +118,9 @@ impl AdaLnBlock {
         let h = modulate(&self.norm.forward_t(x, train)?, &m[0], &m[1])?;
         let x = (x + gated(&self.attn.forward(&h, train)?, &m[2])?)?;
         let h = modulate(&self.norm.forward_t(&x, train)?, &m[3], &m[4])?;
-        let h = self.fc2.forward(&self.fc1.forward(&h)?.gelu_erf()?)?;
+        let h = self
+            .fc2
+            .forward(&pearl_nn::fused::gelu_erf(&self.fc1.forward(&h)?)?)?;
         &x + gated(&h, &m[5])?
     }
 }

@@ -17,7 +17,7 @@
 #![allow(clippy::needless_range_loop)]
 
 pub mod attention;
-mod erf;
+mod fastmath;
 pub mod gated;
 pub mod gelu;
 mod kernel;
@@ -52,7 +52,7 @@ pub(crate) trait Real: WithDType {
 }
 
 macro_rules! impl_real {
-    ($t:ident, $erf:path) => {
+    ($t:ident, $erf:path, $exp:path) => {
         impl Real for $t {
             #[inline(always)]
             fn sqrt(self) -> Self {
@@ -60,7 +60,7 @@ macro_rules! impl_real {
             }
             #[inline(always)]
             fn exp(self) -> Self {
-                $t::exp(self)
+                $exp(self)
             }
             #[inline(always)]
             fn tanh(self) -> Self {
@@ -77,9 +77,10 @@ macro_rules! impl_real {
         }
     };
 }
-// f32 uses the vectorisable rational erf; f64 (the finite-difference checks) libm's exact one.
-impl_real!(f32, erf::erf_f32);
-impl_real!(f64, candle_core::cpu::erf::erf_f64);
+// f32 uses the vectorisable erf / exp of `fastmath`; f64 (what the finite-difference checks
+// run in) the exact library functions.
+impl_real!(f32, fastmath::erf_f32, fastmath::exp_f32);
+impl_real!(f64, candle_core::cpu::erf::erf_f64, f64::exp);
 
 /// The fused ops, by the names `PEARL_FUSED` takes.
 pub const OPS: [&str; 8] = [

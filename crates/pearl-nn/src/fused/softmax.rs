@@ -31,11 +31,11 @@ pub(crate) fn softmax_row<T: Real>(x: &[T], o: &mut [T]) {
         return;
     };
     let m = x.iter().fold(first, |m, &v| m.maxf(v));
-    let mut s = T::zero();
+    // Exponentials in their own loop (it vectorises), then the sum in order.
     for (o, &v) in o.iter_mut().zip(x) {
         *o = (v - m).exp();
-        s += *o;
     }
+    let s = o.iter().fold(T::zero(), |s, &e| s + e);
     for o in o.iter_mut() {
         *o /= s;
     }
