@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
-# Regenerates docs/bench_torch_small.md (policy query) and docs/bench_torch_train_small.md (SFT
-# step): Pearl with its fused CPU kernels, Pearl with them off (PEARL_FUSED=0), and the PyTorch
+# Regenerates docs/bench_torch_small.md (policy query), docs/bench_torch_train_small.md (SFT
+# step) and, where `perf` is installed, docs/bench_profile_small.md (top functions by CPU time):
+# Pearl with its fused CPU kernels, Pearl with them off (PEARL_FUSED=0), and the PyTorch
 # eager stand-in with the same shapes, interleaved A B C A B C, 1 thread each. Run it on an
 # otherwise idle machine. The PyTorch side lives in its own venv (.venv-bench, PyPI's torch
 # wheel, ~5 GB installed), made here on first use.
@@ -37,4 +38,33 @@ day=$(date -u +%F)
   echo
   "$PY" benches/torch_policy/run.py --train --composite --rounds "$ROUNDS" --iters "$TRAIN_ITERS"
 } > docs/bench_torch_train_small.md
+# Where the time goes: `perf record` of one query setting and the SFT step, top functions by
+# self time (CPU samples, model set-up included).
+if command -v perf > /dev/null; then
+  PEARL_BIN=${PEARL:-target/release/pearl}
+  tmp=$(mktemp -d)
+  profile() {
+    RAYON_NUM_THREADS=1 perf record -q -F 499 -o "$tmp/perf.data" "$PEARL_BIN" bench "$@" > /dev/null 2>&1
+    echo '```'
+    # (`|| true`: head closing the pipe early is not a failure under pipefail.)
+    perf report -i "$tmp/perf.data" --no-children --sort symbol --stdio 2>/dev/null \
+      | grep -E '^ +[0-9.]+%' | sed -E 's/[ -]+$//; s/ {2,}/  /g' | head -n 15 || true
+    echo '```'
+  }
+  {
+    echo "# Profile: top functions by self time (small preset, 1 thread)"
+    echo
+    echo "\`bash benches/regenerate.sh\` (\`perf record\`, $day). \`[k]\` is the kernel (page clearing"
+    echo "is page faults on fresh memory); \`gemm_*\` the matrix products."
+    echo
+    echo "## Query, K = 4, batch 1 (\`pearl bench --k 4 --batch 1 --iters 30\`)"
+    echo
+    profile --k 4 --horizon 8 --batch 1 --iters 30
+    echo
+    echo "## SFT step, K = 4, batch 8 (\`pearl bench --k 4 --batch 8 --train --iters 5\`)"
+    echo
+    profile --k 4 --horizon 8 --batch 8 --train --iters 5
+  } > docs/bench_profile_small.md
+  rm -rf "$tmp"
+fi
 cat docs/bench_torch_small.md docs/bench_torch_train_small.md

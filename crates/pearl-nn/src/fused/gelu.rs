@@ -75,11 +75,23 @@ fn derivative<T: Real>(kind: Kind, v: T) -> T {
 /// Elementwise work is split into rows of this many values for the row-parallel driver.
 const CHUNK: usize = 1024;
 
-fn map<T: Real>(x: &[T], f: impl Fn(usize, T) -> T + Sync) -> Vec<T> {
+/// `f(x[i])` for every value. Zipped slices (no indexing, so no bounds checks) and a `kind`
+/// fixed per call let the loop vectorise.
+fn map<T: Real>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
     rows(x.len(), CHUNK, |r, o| {
-        let base = r * CHUNK;
-        for (k, o) in o.iter_mut().enumerate() {
-            *o = f(base + k, x[base + k]);
+        let xs = &x[r * CHUNK..r * CHUNK + o.len()];
+        for (o, &v) in o.iter_mut().zip(xs) {
+            *o = f(v);
+        }
+    })
+}
+
+/// `f(x[i], g[i])` for every value, like [`map`].
+fn map2<T: Real>(x: &[T], g: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
+    rows(x.len(), CHUNK, |r, o| {
+        let span = r * CHUNK..r * CHUNK + o.len();
+        for ((o, &v), &gv) in o.iter_mut().zip(&x[span.clone()]).zip(&g[span]) {
+            *o = f(v, gv);
         }
     })
 }
@@ -100,7 +112,11 @@ impl Kernel<1> for Gelu {
     }
 
     fn run<T: Real>(&self, [(x, l)]: Args<T, 1>) -> Out<T> {
-        Ok((map(x, |_, v| value(self.kind, v)), l.shape().clone()))
+        let y = match self.kind {
+            Kind::Erf => map(x, |v| value(Kind::Erf, v)),
+            Kind::Tanh => map(x, |v| value(Kind::Tanh, v)),
+        };
+        Ok((y, l.shape().clone()))
     }
 }
 
@@ -122,7 +138,10 @@ impl Kernel<2> for GeluBwd {
 
     fn run<T: Real>(&self, [(x, l), (g, _)]: Args<T, 2>) -> Out<T> {
         same_len(self.op_name(), x, g)?;
-        let dx = map(x, |i, v| g[i] * derivative(self.kind, v));
+        let dx = match self.kind {
+            Kind::Erf => map2(x, g, |v, gv| gv * derivative(Kind::Erf, v)),
+            Kind::Tanh => map2(x, g, |v, gv| gv * derivative(Kind::Tanh, v)),
+        };
         Ok((dx, l.shape().clone()))
     }
 }

@@ -164,6 +164,14 @@ pub(crate) fn unsupported<R>(op: &str, s: &CpuStorage) -> Result<R> {
 
 /// Inputs below this many elements run single-threaded.
 const PAR_MIN: usize = 1 << 14;
+
+/// True when an input of `len` elements is worth splitting across rayon's pool: it is large
+/// and the pool has more than one thread. With one thread, a parallel iterator still hands the
+/// work to the pool's worker and puts the caller to sleep (a context switch per op), so it
+/// runs on the calling thread instead; the results are the same either way.
+fn parallel(len: usize) -> bool {
+    len >= PAR_MIN && rayon::current_num_threads() > 1
+}
 /// Row-block size (in elements) for reductions across rows: fixed so that results do not
 /// depend on the number of threads.
 const BLOCK_ELEMS: usize = 1 << 13;
@@ -173,7 +181,7 @@ pub(crate) fn for_rows<T: Send>(out: &mut [T], d: usize, f: impl Fn(usize, &mut 
     if d == 0 {
         return;
     }
-    if out.len() < PAR_MIN {
+    if !parallel(out.len()) {
         out.chunks_mut(d).enumerate().for_each(|(r, o)| f(r, o));
     } else {
         out.par_chunks_mut(d)
@@ -224,7 +232,7 @@ pub(crate) fn for_rows_acc<T: Real>(
         }
         acc
     };
-    let partials: Vec<Vec<T>> = if out.len() < PAR_MIN {
+    let partials: Vec<Vec<T>> = if !parallel(out.len()) {
         out.chunks_mut(block * d).enumerate().map(run).collect()
     } else {
         out.par_chunks_mut(block * d).enumerate().map(run).collect()
@@ -264,12 +272,17 @@ pub(crate) fn for_batches<T: Real>(
     if td == 0 || acc_len == 0 || b == 0 {
         return accs;
     }
-    let min_len = if out.len() < PAR_MIN { b } else { 1 };
-    out.par_chunks_mut(td)
-        .zip(accs.par_chunks_mut(acc_len))
-        .enumerate()
-        .with_min_len(min_len)
-        .for_each(|(bi, (o, a))| f(bi, o, a));
+    if !parallel(out.len()) {
+        out.chunks_mut(td)
+            .zip(accs.chunks_mut(acc_len))
+            .enumerate()
+            .for_each(|(bi, (o, a))| f(bi, o, a));
+    } else {
+        out.par_chunks_mut(td)
+            .zip(accs.par_chunks_mut(acc_len))
+            .enumerate()
+            .for_each(|(bi, (o, a))| f(bi, o, a));
+    }
     accs
 }
 
