@@ -11,7 +11,8 @@ use pearl_cli::{run, Cli};
 static GLOBAL: mimalloc::MiMalloc = mimalloc::MiMalloc;
 
 /// mimalloc v3's `mi_option_purge_delay` (`mimalloc.h`, enum `mi_option_e`; the Rust bindings
-/// name no constant for it). Its default is 10 ms; `pearl_cli`'s test checks the index.
+/// name no constant for it). Its default is 1000 ms (`src/options.c`); the test below checks
+/// the index by that default.
 #[cfg(feature = "mimalloc")]
 const MI_OPTION_PURGE_DELAY: libmimalloc_sys::mi_option_t = 15;
 
@@ -60,11 +61,11 @@ mod tests {
 
     #[test]
     fn the_purge_delay_option_index_matches_the_linked_mimalloc() {
-        // mimalloc documents the purge delay's default as 10 (ms); a wrong index reads another
-        // option's default.
+        // mimalloc v3's purge delay defaults to 1000 (ms), a value no neighbouring option has;
+        // a wrong index reads another option's default.
         if std::env::var_os("MIMALLOC_PURGE_DELAY").is_none() {
             let v = unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) };
-            assert_eq!(v, 10);
+            assert_eq!(v, 1000);
         }
         super::keep_freed_memory();
         let v = unsafe { libmimalloc_sys::mi_option_get(MI_OPTION_PURGE_DELAY) };
