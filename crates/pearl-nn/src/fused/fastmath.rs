@@ -45,9 +45,9 @@ const EXP_P: [f32; 6] = [
     8.333_452e-3,
     4.166_579_6e-2,
     1.666_666_5e-1,
-    5.000_000_1e-1,
+    0.5, // Cephes: 5.0000001201e-1, which is 0.5 in f32
 ];
-const LN2_HI: f32 = 0.693_359_4;
+const LN2_HI: f32 = 355.0 / 512.0; // 0.693359375, exact in f32
 const LN2_LO: f32 = -2.121_944_4e-4;
 /// Below this `exp` underflows to the subnormals: 0 is returned (an absolute error < 1.2e-38).
 const EXP_LO: f32 = -87.33;
