@@ -94,9 +94,10 @@ pub const OPS: [&str; 8] = [
     "linear",
 ];
 
-/// The ops fused when `PEARL_FUSED` is unset: all of them, which together made the SFT step
-/// 0.77x and the K = 4 query 0.87x of the composite expressions (the K = 0 batch-8 query 1.23x;
-/// docs/results.md, "Fused CPU kernels").
+/// The ops fused when `PEARL_FUSED` is unset: all of them. Against the composite expressions
+/// (`PEARL_FUSED=0`) they make the SFT step 0.80x (batch 8) / 0.68x (batch 32) and the queries
+/// 0.74x-0.92x, except the K = 4 batch-1 query (1.07x, within noise) (docs/results.md,
+/// "Against PyTorch eager, before and after").
 pub const DEFAULT_OPS: [&str; 8] = OPS;
 
 /// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`
