@@ -214,37 +214,26 @@ fn gemm_rm<T: Real>(
     bt: bool,
     alpha: T,
 ) {
-    assert!(dst.len() >= m * n && a.len() >= m * k && b.len() >= k * n);
+    assert!(dst.len() >= m * n);
     if m == 0 || n == 0 {
         return;
     }
-    let (a_cs, a_rs) = if at { (m as isize, 1) } else { (1, k as isize) };
-    let (b_cs, b_rs) = if bt { (k as isize, 1) } else { (1, n as isize) };
-    // SAFETY: the asserts above keep every index of the m x n destination and the m x k / k x n
-    // operands (under the strides chosen for their storage) inside the slices; `T` is f32 or f64.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            a_cs,
-            a_rs,
-            b.as_ptr(),
-            b_cs,
-            b_rs,
-            T::zero(),
-            alpha,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
+    if k == 0 {
+        dst[..m * n].fill(T::zero());
+        return;
     }
+    // SAFETY: `dst` holds at least the m x n values written.
+    unsafe {
+        super::linear::gemm_into(
+            dst.as_mut_ptr(),
+            (m, n, k),
+            (a, at),
+            (b, bt),
+            false,
+            alpha,
+            gemm::Parallelism::None,
+        )
+    };
 }
 
 /// The attention probabilities `P = softmax(Q K^T * scale + mask)` (Tq x Tk) of head `bh`.

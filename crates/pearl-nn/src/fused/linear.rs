@@ -61,21 +61,23 @@ fn parallelism(m: usize, n: usize, k: usize) -> gemm::Parallelism {
     }
 }
 
-/// `dst (m x n) = [dst +] op(a) op(b)` for row-major operands: `op(a)` is `a` (m x k) or, with
-/// `at`, the transpose of a stored (k x m); `op(b)` is `b` (k x n) or, with `bt`, the transpose
-/// of a stored (n x k). `accumulate` adds to `dst`, else `dst` is only written.
+/// `dst (m x n) = [dst +] scale * op(a) op(b)` for row-major operands: `op(a)` is `a` (m x k)
+/// or, with `at`, the transpose of a stored (k x m); `op(b)` is `b` (k x n) or, with `bt`, the
+/// transpose of a stored (n x k). `accumulate` adds to `dst`, else `dst` is only written. The one
+/// call into the `gemm` crate (candle's CPU matmul) of the fused kernels; attention uses it per
+/// head with `Parallelism::None`.
 ///
 /// # Safety
 /// `dst` must point to `m * n` writable values, initialised when `accumulate`.
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_into<T: Real>(
+pub(crate) unsafe fn gemm_into<T: Real>(
     dst: *mut T,
     (m, n, k): (usize, usize, usize),
-    a: &[T],
-    at: bool,
-    b: &[T],
-    bt: bool,
+    (a, at): (&[T], bool),
+    (b, bt): (&[T], bool),
     accumulate: bool,
+    scale: T,
+    par: gemm::Parallelism,
 ) {
     assert!(a.len() >= m * k && b.len() >= k * n && k > 0);
     let (a_cs, a_rs) = if at { (m as isize, 1) } else { (1, k as isize) };
@@ -99,11 +101,11 @@ unsafe fn gemm_into<T: Real>(
             b_cs,
             b_rs,
             T::one(),
-            T::one(),
+            scale,
             false,
             false,
             false,
-            parallelism(m, n, k),
+            par,
         );
     }
 }
@@ -115,7 +117,16 @@ fn gemm_new<T: Real>(dims: (usize, usize, usize), a: &[T], at: bool, b: &[T], bt
     // SAFETY: `out` has capacity for the `m * n` values the GEMM writes (k > 0, asserted in
     // `gemm_into`), which are then all initialised.
     unsafe {
-        gemm_into(out.as_mut_ptr(), dims, a, at, b, bt, false);
+        let par = parallelism(dims.0, dims.1, dims.2);
+        gemm_into(
+            out.as_mut_ptr(),
+            dims,
+            (a, at),
+            (b, bt),
+            false,
+            T::one(),
+            par,
+        );
         out.set_len(len);
     }
     out
@@ -157,7 +168,18 @@ impl Kernel<3> for Linear {
             out.extend_from_slice(b);
         }
         // SAFETY: `out` holds `r * o` initialised values.
-        unsafe { gemm_into(out.as_mut_ptr(), (r, o, i), x, false, w, true, true) };
+        let par = parallelism(r, o, i);
+        unsafe {
+            gemm_into(
+                out.as_mut_ptr(),
+                (r, o, i),
+                (x, false),
+                (w, true),
+                true,
+                T::one(),
+                par,
+            )
+        };
         Ok((out, (r, o).into()))
     }
 }
