@@ -38,8 +38,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", required=True, type=Path)
     r.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
-    rl = sub.add_parser("record-libero", help="record scripted LIBERO-Object demonstrations as a LeRobot v3.0 dataset")
-    rl.add_argument("--suite", default="libero_object", help="LIBERO suite (libero_object)")
+    rl = sub.add_parser("record-libero", help="record scripted LIBERO pick-and-place episodes as a LeRobot v3.0 dataset")
+    rl.add_argument("--suite", default="libero_object",
+                    help="LIBERO suite; every chosen task needs an (In obj container) or (On obj obj) goal")
     rl.add_argument("--tasks", default=None, help="task ids: a range 0-9, a list 0,3,5 or both (default: all)")
     rl.add_argument("--episodes", type=int, default=20, help="successful episodes to keep per task")
     rl.add_argument("--seed", type=int, default=0, help="attempt a resets with env.seed(seed * 100003 + a)")
@@ -49,6 +50,8 @@ def build_parser() -> argparse.ArgumentParser:
     rl.add_argument("--max-attempts-factor", type=float, default=2.0, help="give up on a task after factor x episodes attempts")
     rl.add_argument("--action-noise", type=float, default=0.0, help="Gaussian std added to the expert's xyz actions (seeded)")
     rl.add_argument("--full-render", action="store_true", help="keep MuJoCo anti-aliasing and reflections (slower)")
+    rl.add_argument("--keep-failures", action="store_true",
+                    help="keep every episode, solved or not (world-model video, not demonstrations)")
     rl.add_argument("--out", required=True, type=Path)
     rl.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
@@ -104,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
             rep = record_libero(args.suite, args.tasks, args.episodes, args.seed, args.image_size, args.out,
                                 max_steps=args.max_steps, post_success_steps=args.post_success_steps,
                                 max_attempts_factor=args.max_attempts_factor, action_noise=args.action_noise,
-                                fast_render=not args.full_render, overwrite=args.overwrite)
+                                fast_render=not args.full_render, overwrite=args.overwrite,
+                                keep_failures=args.keep_failures)
             print(json.dumps(rep, indent=1))
             for t, r in rep["tasks"].items():
                 print(f"task {t}: kept {r['kept']}/{rep['episodes_per_task']} ({r['successes']}/{r['attempts']} attempts "

@@ -1,4 +1,9 @@
-"""`pearl-sim record-libero`: scripted LIBERO-Object demonstrations -> LeRobot v3.0 dataset.
+"""`pearl-sim record-libero`: scripted LIBERO pick-and-place episodes -> LeRobot v3.0 dataset.
+
+Demonstrations for LIBERO-Object (every goal is `(In <object> basket_1_contain_region)`), and
+world-model video from other suites' pick-and-place tasks (LIBERO-90's living-room and plate
+scenes: `(In <object> <container>_contain_region)` or `(On <object> <object>)` goals), which
+`--keep-failures` keeps whether the expert succeeds or not.
 
 Conventions are OpenVLA-OFT's (the ones `eval-libero` serves), so a policy trained on the
 dataset sees at training time exactly what `eval-libero` sends it:
@@ -53,7 +58,9 @@ from .eval_libero import (
 )
 from .lerobot_writer import LeRobotWriter
 
-RECORD_SUITES = ("libero_object",)  # suites whose goals are all "put <object> in <container>"
+# Release height over the target's body position: into a container from above its rim, onto an
+# object (a plate) from just over it.
+PLACE_DZ = {"in": 0.15, "on": 0.10}
 STATE_NAMES = ["eef_x", "eef_y", "eef_z", "eef_axis_angle_x", "eef_axis_angle_y", "eef_axis_angle_z",
                "gripper_qpos_left", "gripper_qpos_right"]
 ACTION_NAMES = ["dx", "dy", "dz", "drx", "dry", "drz", "gripper"]
@@ -98,15 +105,36 @@ def parse_task_ids(spec: str | None, n_tasks: int) -> list[int]:
     return ids
 
 
-def pick_place_targets(goal_state: list) -> tuple[str, str]:
-    """BDDL goal `[['in', obj, '<container>_contain_region']]` -> (obj, container)."""
+def pick_place_targets(goal_state: list) -> tuple[str, str, str]:
+    """A BDDL goal with one pick-and-place predicate -> (object, target, kind).
+
+    `[['in', obj, '<container>_contain_region']]` -> (obj, container, "in");
+    `[['on', obj, '<object>']]` (a movable object such as a plate, not a region) -> (obj, object, "on").
+    """
     preds = [g for g in goal_state if isinstance(g, (list, tuple))]
-    if len(preds) != 1 or len(preds[0]) != 3 or str(preds[0][0]).lower() != "in":
-        raise PearlSimError(f"no scripted expert for goal {goal_state!r}: expected a single (In object container)")
-    _, obj, region = preds[0]
-    suffix = "_contain_region"
-    container = region[: -len(suffix)] if region.endswith(suffix) else region
-    return str(obj), str(container)
+    if len(preds) == 1 and len(preds[0]) == 3:
+        kind, obj, target = (str(x) for x in preds[0])
+        kind = kind.lower()
+        suffix = "_contain_region"
+        if kind == "in" and target.endswith(suffix):
+            return obj, target[: -len(suffix)], "in"
+        if kind == "on" and not target.endswith(("_region", "_side")):
+            return obj, target, "on"
+    raise PearlSimError(f"no scripted expert for goal {goal_state!r}: expected a single (In object "
+                        "<container>_contain_region) or (On object <object>)")
+
+
+def task_goal(suite, task_id: int) -> tuple[str, str, str]:
+    """`pick_place_targets` of a task's BDDL goal, read without building the env."""
+    from libero.libero import get_libero_path
+    from libero.libero.envs.bddl_utils import robosuite_parse_problem
+
+    task = suite.get_task(task_id)
+    bddl = os.path.join(get_libero_path("bddl_files"), task.problem_folder, task.bddl_file)
+    try:
+        return pick_place_targets(robosuite_parse_problem(bddl)["goal_state"])
+    except PearlSimError as e:
+        raise PearlSimError(f"task {task_id} ({task.language!r}): {e}") from None
 
 
 def env_gripper_to_dataset(g: np.ndarray | float) -> np.ndarray:
@@ -142,13 +170,15 @@ class PickPlaceExpert:
     above the object (+0.12), descend to the grasp height (+0.03, but at most 0.01 under the
     object's top and at least 0.01 over its bottom: flat boxes are gripped low), close
     (`grasp_steps`), lift (+0.25 over the grasp point), above the container (+0.25, never lower
-    than the lift: a tall bottle clears the rim), lower (+0.15), open (until the end).
+    than the lift: a tall bottle clears the rim), lower (`place_dz`: +0.15 into a container,
+    +0.10 onto an object, `PLACE_DZ`), open (until the end).
     A phase ends when the eef is within `tol` (descent: `tol / 2`) of its target or after
     `phase_timeout` steps. Returns LIBERO env actions (gripper -1 = open, +1 = close).
     """
 
     obj: str
     container: str
+    place_dz: float = PLACE_DZ["in"]
     gain: float = 12.0
     tol: float = 0.01
     grasp_steps: int = 12
@@ -181,7 +211,7 @@ class PickPlaceExpert:
         if self.phase == 4:
             return np.array([c[0], c[1], max(c[2] + 0.25, self.hold[2] + 0.25)]), 1.0
         if self.phase == 5:
-            return c + 0.15 * up, 1.0
+            return c + self.place_dz * up, 1.0
         return self.hold, -1.0
 
     def act(self, obs: dict) -> np.ndarray:
@@ -253,6 +283,9 @@ def run_expert_episode(env, expert: PickPlaceExpert, env_seed: int, image_size: 
         apply_fast_render(env)
     for _ in range(NUM_STEPS_WAIT):
         obs, _r, _done, _info = env.step(DUMMY_ACTION)
+    missing = [k for k in (f"{expert.obj}_pos", f"{expert.container}_pos") if k not in obs]
+    if missing:
+        raise PearlSimError(f"the observation has no {missing}: the expert needs both positions")
     expert.reset(float(obs[f"{expert.obj}_pos"][2]), object_extent_z(env, expert.obj))
     images, wrists, states, actions = [], [], [], []
     success_at = None
@@ -279,10 +312,8 @@ def run_expert_episode(env, expert: PickPlaceExpert, env_seed: int, image_size: 
 
 def _check_args(suite_name: str, episodes: int, image_size: int, max_steps: int | None,
                 max_attempts_factor: float, action_noise: float, post_success_steps: int) -> None:
-    if suite_name not in RECORD_SUITES:
-        known = f" ({suite_name} is a LIBERO suite, but its goals are not all pick-and-place into a container)" \
-            if suite_name in TASK_MAX_STEPS else ""
-        raise PearlSimError(f"unknown suite {suite_name!r} for record-libero; supported: {list(RECORD_SUITES)}{known}")
+    if suite_name not in TASK_MAX_STEPS:
+        raise PearlSimError(f"unknown suite {suite_name!r} for record-libero; one of {sorted(TASK_MAX_STEPS)}")
     if episodes < 1:
         raise PearlSimError(f"--episodes must be >= 1, got {episodes}")
     if image_size < 1:
@@ -303,14 +334,17 @@ def record(suite_name: str, tasks: str | None, episodes: int, seed: int, image_s
            keep_failures: bool = False) -> dict[str, Any]:
     """Record `episodes` successful expert episodes per task (at most `factor x episodes` attempts).
 
-    `max_steps` defaults to OFT's budget for the suite (280 for libero_object). `keep_failures`
-    writes failed episodes too (tests only: a capped episode still checks the schema).
+    Every task must have a pick-and-place goal (`pick_place_targets`); all are checked before
+    anything is simulated. `max_steps` defaults to OFT's budget for the suite (280 for
+    libero_object). `keep_failures` writes failed episodes too: world-model video, where what
+    matters is the scene moving, not the task being solved (and the tests' capped episode).
     """
     _check_args(suite_name, episodes, image_size, max_steps, max_attempts_factor, action_noise, post_success_steps)
     if max_steps is None:
         max_steps = TASK_MAX_STEPS[suite_name]
     suite = libero_suite(suite_name)
     ids = parse_task_ids(tasks, suite.n_tasks)
+    goals = {tid: task_goal(suite, tid) for tid in ids}
 
     writer = LeRobotWriter(out, fps=FPS, features=libero_features(image_size), robot_type="panda", overwrite=overwrite)
     max_attempts = max(episodes, int(np.ceil(episodes * max_attempts_factor)))
@@ -328,10 +362,10 @@ def record(suite_name: str, tasks: str | None, episodes: int, seed: int, image_s
         task = suite.get_task(tid)
         env = make_env(suite, tid)
         try:
-            obj, container = pick_place_targets(env.env.parsed_problem["goal_state"])
+            obj, container, kind = goals[tid]
             if env.env.control_freq != FPS:
                 raise PearlSimError(f"task {tid}: control_freq {env.env.control_freq}, expected {FPS}")
-            expert = PickPlaceExpert(obj, container)
+            expert = PickPlaceExpert(obj, container, place_dz=PLACE_DZ[kind])
             rng = np.random.default_rng([seed, zlib.crc32(task.name.encode())]) if action_noise > 0 else None
             kept, attempts, successes, failed, errors, lengths, steps_task = 0, 0, 0, [], [], [], 0
             bar = Progress(episodes, desc=f"{suite_name} task {tid}")
@@ -367,7 +401,7 @@ def record(suite_name: str, tasks: str | None, episodes: int, seed: int, image_s
         dt = time.time() - t_task
         total_steps += steps_task
         report["tasks"][str(tid)] = {
-            "task_id": tid, "instruction": task.language, "object": obj, "container": container,
+            "task_id": tid, "instruction": task.language, "object": obj, "container": container, "goal": kind,
             "kept": kept, "successes": successes, "attempts": attempts, "complete": kept >= episodes,
             "failed_env_seeds": failed, "errors": errors,
             "expert_success_rate": successes / attempts if attempts else None,

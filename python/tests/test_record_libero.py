@@ -38,8 +38,11 @@ def test_parse_task_ids():
 
 
 def test_pick_place_targets():
-    assert pick_place_targets(GOAL) == ("alphabet_soup_1", "basket_1")
-    for bad in ([["on", "a_1", "plate_1"]], [["in", "a_1", "b_1_contain_region"], ["in", "c_1", "b_1_contain_region"]], []):
+    assert pick_place_targets(GOAL) == ("alphabet_soup_1", "basket_1", "in")
+    assert pick_place_targets([["On", "akita_black_bowl_1", "plate_1"]]) == ("akita_black_bowl_1", "plate_1", "on")
+    for bad in ([["on", "a_1", "wooden_cabinet_1_top_side"]], [["on", "a_1", "table_plate_left_region"]],
+                [["in", "a_1", "b_1_contain_region"], ["in", "c_1", "b_1_contain_region"]],
+                [["open", "wooden_cabinet_1_top_region"]], [["in", "a_1", "b_1_top_region"]], []):
         with pytest.raises(PearlSimError, match="no scripted expert"):
             pick_place_targets(bad)
 
@@ -107,7 +110,6 @@ def test_expert_phases_on_a_point_mass():
 
 @pytest.mark.parametrize("kw, msg", [
     ({"suite_name": "libero_nope"}, "unknown suite"),
-    ({"suite_name": "libero_spatial"}, "unknown suite"),
     ({"episodes": 0}, "--episodes must be >= 1"),
     ({"image_size": 0}, "--image-size"),
     ({"max_steps": 0}, "--max-steps"),
@@ -128,6 +130,14 @@ def test_cli_reports_user_errors_without_traceback(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "pearl-sim: error: unknown suite 'libero_nope'" in err and "--episodes must be >= 1" in err
     assert "Traceback" not in err
+
+
+@requires_libero
+def test_tasks_without_a_pick_and_place_goal_are_refused_up_front(tmp_path):
+    # libero_90 task 0: "close the top drawer of the cabinet"; 46: alphabet soup into the basket
+    with pytest.raises(PearlSimError, match=r"task 0 \('close the top drawer of the cabinet'\): no scripted expert"):
+        record("libero_90", "46,0", 1, 0, 32, tmp_path / "ds")
+    assert not (tmp_path / "ds").exists()
 
 
 @requires_libero
