@@ -29,11 +29,11 @@ mkdir -p "$OUT"
 
 if [ ! -f "$DATA/meta/info.json" ]; then
   "$SIM" record-libero --suite libero_object --tasks 0-9 --episodes "$EPISODES" --seed 0 --image-size 64 \
-    --out "$DATA" --overwrite
+    --out "$DATA" --resume
 fi
 if [ ! -f "$WM_DATA/meta/info.json" ]; then
   "$SIM" record-libero --suite libero_90 --tasks "$WM_TASKS" --episodes "$WM_EPISODES" --seed 1 --image-size 64 \
-    --max-steps 200 --action-noise 0.05 --keep-failures --out "$WM_DATA" --overwrite
+    --max-steps 200 --action-noise 0.05 --keep-failures --out "$WM_DATA" --resume
 fi
 if [ ! -f "$OUT/world_model/wm/checkpoint/world_model.safetensors" ]; then
   PEARL="$PEARL" OUT="$OUT/world_model" DATA="$DATA" WM_DATA="$WM_DATA" STEPS_SCALE="$S" \

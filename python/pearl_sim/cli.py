@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
                     help="keep every episode, solved or not (world-model video, not demonstrations)")
     rl.add_argument("--out", required=True, type=Path)
     rl.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
+    rl.add_argument("--resume", action="store_true",
+                    help="keep the finished tasks of an interrupted run (OUT.parts/) and record the rest")
 
     e = sub.add_parser("eval-metaworld", help="evaluate a policy server on Meta-World v3")
     e.add_argument("--host", default="127.0.0.1")
@@ -108,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
                                 max_steps=args.max_steps, post_success_steps=args.post_success_steps,
                                 max_attempts_factor=args.max_attempts_factor, action_noise=args.action_noise,
                                 fast_render=not args.full_render, overwrite=args.overwrite,
-                                keep_failures=args.keep_failures)
+                                keep_failures=args.keep_failures, resume=args.resume)
             print(json.dumps(rep, indent=1))
             for t, r in rep["tasks"].items():
                 print(f"task {t}: kept {r['kept']}/{rep['episodes_per_task']} ({r['successes']}/{r['attempts']} attempts "

@@ -385,3 +385,29 @@ def read_lerobot_dataset(root: str | Path) -> dict[str, Any]:
     tasks = pq.read_table(root / TASKS_PATH)
     stats = json.loads((root / "meta/stats.json").read_text())
     return {"info": info, "episodes": episodes, "data": data, "tasks": tasks, "stats": stats, "data_files": data_files}
+
+
+def read_episodes(root: str | Path):
+    """Yield `(frames, task)` for every episode of a dataset written here, in episode order:
+    `frames` as `LeRobotWriter.add_episode` takes it (user features only, images decoded from
+    PNG to uint8 arrays), so `add_episode(*ep)` copies an episode losslessly."""
+    from .common import decode_png
+
+    ds = read_lerobot_dataset(root)
+    features = ds["info"]["features"]
+    user = [k for k in features if k not in DEFAULT_FEATURES]
+    data = ds["data"]
+    tasks = ds["episodes"].column("tasks").to_pylist()
+    starts = ds["episodes"].column("dataset_from_index").to_pylist()
+    ends = ds["episodes"].column("dataset_to_index").to_pylist()
+    first = int(data.column("index")[0].as_py()) if data.num_rows else 0
+    for ep_tasks, lo, hi in zip(tasks, starts, ends):
+        rows = data.slice(lo - first, hi - lo)
+        frames: dict[str, np.ndarray] = {}
+        for k in user:
+            col = rows.column(k).to_pylist()
+            if features[k]["dtype"] == "image":
+                frames[k] = np.stack([decode_png(c["bytes"]) for c in col])
+            else:
+                frames[k] = np.asarray(col, dtype=np.dtype(features[k]["dtype"]))
+        yield frames, ep_tasks[0]

@@ -35,8 +35,10 @@ its grasp height from the object's MuJoCo collision geometry (flat boxes are gri
 
 from __future__ import annotations
 
+import json
 import os
 import re
+import shutil
 import sys
 import time
 import zlib
@@ -56,7 +58,7 @@ from .eval_libero import (
     libero_suite,
     libero_request,
 )
-from .lerobot_writer import LeRobotWriter
+from .lerobot_writer import LeRobotWriter, read_episodes
 
 # Release height over the target's body position: into a container from above its rim, onto an
 # object (a plate) from just over it.
@@ -328,16 +330,88 @@ def _check_args(suite_name: str, episodes: int, image_size: int, max_steps: int 
         raise PearlSimError("--post-success-steps must be >= 0")
 
 
+def _record_task(suite, suite_name: str, tid: int, goal: tuple[str, str, str], episodes: int, seed: int,
+                 image_size: int, part: Path, max_steps: int, post_success_steps: int, max_attempts: int,
+                 action_noise: float, fast_render: bool, keep_failures: bool) -> dict[str, Any]:
+    """One task into its own finished dataset `part`; returns the task's report entry."""
+    task = suite.get_task(tid)
+    obj, container, kind = goal
+    writer = LeRobotWriter(part, fps=FPS, features=libero_features(image_size), robot_type="panda", overwrite=True)
+    env = make_env(suite, tid)
+    t_task = time.time()
+    try:
+        if env.env.control_freq != FPS:
+            raise PearlSimError(f"task {tid}: control_freq {env.env.control_freq}, expected {FPS}")
+        expert = PickPlaceExpert(obj, container, place_dz=PLACE_DZ[kind])
+        rng = np.random.default_rng([seed, zlib.crc32(task.name.encode())]) if action_noise > 0 else None
+        kept, attempts, successes, failed, errors, lengths, steps_task = 0, 0, 0, [], [], [], 0
+        bar = Progress(episodes, desc=f"{suite_name} task {tid}")
+        while kept < episodes and attempts < max_attempts:
+            env_seed = seed * SEED_STRIDE + attempts
+            try:
+                data, ok = run_expert_episode(env, expert, env_seed, image_size, max_steps, post_success_steps,
+                                              fast_render, action_noise, rng)
+            except PearlSimError:
+                raise
+            except Exception as e:  # a sim crash fails the attempt (as in OFT's eval), not the run
+                errors.append({"env_seed": env_seed, "error": f"{type(e).__name__}: {e}"})
+                failed.append(env_seed)
+                attempts += 1
+                continue
+            steps_task += len(data["action"]) + NUM_STEPS_WAIT
+            successes += int(ok)
+            if ok or keep_failures:
+                writer.add_episode(data, task.language)
+                kept += 1
+                lengths.append(int(len(data["action"])))
+                bar.update(1, len=lengths[-1], ok=successes)
+            if not ok:
+                failed.append(env_seed)
+            attempts += 1
+        bar.close()
+    finally:
+        try:
+            env.close()
+        except Exception:
+            pass
+    if writer.episodes:
+        writer.finalize()
+    dt = time.time() - t_task
+    return {
+        "task_id": tid, "instruction": task.language, "object": obj, "container": container, "goal": kind,
+        "kept": kept, "successes": successes, "attempts": attempts, "complete": kept >= episodes,
+        "failed_env_seeds": failed, "errors": errors,
+        "expert_success_rate": successes / attempts if attempts else None,
+        "mean_length": float(np.mean(lengths)) if lengths else None,
+        "env_steps": steps_task, "seconds": dt, "steps_per_s": steps_task / dt if dt > 0 else None,
+    }
+
+
+def parts_dir(out: Path) -> Path:
+    """Where a recording keeps its finished per-task datasets until they are merged into `out`."""
+    out = Path(out)
+    return out.with_name(out.name + ".parts")
+
+
+PART_REPORT = "task_report.json"  # written last: a part with it is finished
+
+
 def record(suite_name: str, tasks: str | None, episodes: int, seed: int, image_size: int, out: Path,
            max_steps: int | None = None, post_success_steps: int = 10, max_attempts_factor: float = 2.0,
            action_noise: float = 0.0, fast_render: bool = True, overwrite: bool = False,
-           keep_failures: bool = False) -> dict[str, Any]:
+           keep_failures: bool = False, resume: bool = False) -> dict[str, Any]:
     """Record `episodes` successful expert episodes per task (at most `factor x episodes` attempts).
 
     Every task must have a pick-and-place goal (`pick_place_targets`); all are checked before
     anything is simulated. `max_steps` defaults to OFT's budget for the suite (280 for
     libero_object). `keep_failures` writes failed episodes too: world-model video, where what
     matters is the scene moving, not the task being solved (and the tests' capped episode).
+
+    Nothing recorded is lost to an interruption: each task is written to its own finished
+    dataset under `parts_dir(out)` (with its report, written last) and the parts are merged into
+    `out` at the end, in task order. `resume` keeps the finished parts of an interrupted run
+    with the same arguments and records only the other tasks; every episode depends only on
+    its task, seed and attempt, so a resumed recording equals an uninterrupted one.
     """
     _check_args(suite_name, episodes, image_size, max_steps, max_attempts_factor, action_noise, post_success_steps)
     if max_steps is None:
@@ -345,83 +419,62 @@ def record(suite_name: str, tasks: str | None, episodes: int, seed: int, image_s
     suite = libero_suite(suite_name)
     ids = parse_task_ids(tasks, suite.n_tasks)
     goals = {tid: task_goal(suite, tid) for tid in ids}
+    out, parts = Path(out), parts_dir(out)
+    if resume and parts.exists() and out.exists():
+        shutil.rmtree(out)  # a merge that was interrupted: the parts go only after `out` is complete
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise PearlSimError(f"output directory {out} exists and is not empty (use --overwrite)")
+    if parts.exists() and not resume:
+        if not overwrite:
+            raise PearlSimError(f"{parts} holds the finished tasks of an interrupted recording: "
+                                "--resume continues it, --overwrite starts again")
+        shutil.rmtree(parts)
 
-    writer = LeRobotWriter(out, fps=FPS, features=libero_features(image_size), robot_type="panda", overwrite=overwrite)
     max_attempts = max(episodes, int(np.ceil(episodes * max_attempts_factor)))
-    report: dict[str, Any] = {
+    settings = {
         "suite": suite_name, "seed": seed, "image_size": image_size, "render_resolution": RENDER_RESOLUTION,
         "fps": FPS, "max_steps": max_steps, "num_steps_wait": NUM_STEPS_WAIT, "post_success_steps": post_success_steps,
         "episodes_per_task": episodes, "max_attempts_per_task": max_attempts, "action_noise": action_noise,
-        "fast_render": fast_render, "keep_failures": keep_failures, "init_states": INIT_STATES,
-        "gripper_convention": GRIPPER_CONVENTION, "tasks": {},
+        "fast_render": fast_render, "keep_failures": keep_failures,
     }
-    report_path = Path(out) / "record_report.json"
+    report: dict[str, Any] = {**settings, "init_states": INIT_STATES, "gripper_convention": GRIPPER_CONVENTION,
+                              "tasks": {}}
     t0 = time.time()
-    total_steps = 0
     for tid in ids:
-        task = suite.get_task(tid)
-        env = make_env(suite, tid)
-        try:
-            obj, container, kind = goals[tid]
-            if env.env.control_freq != FPS:
-                raise PearlSimError(f"task {tid}: control_freq {env.env.control_freq}, expected {FPS}")
-            expert = PickPlaceExpert(obj, container, place_dz=PLACE_DZ[kind])
-            rng = np.random.default_rng([seed, zlib.crc32(task.name.encode())]) if action_noise > 0 else None
-            kept, attempts, successes, failed, errors, lengths, steps_task = 0, 0, 0, [], [], [], 0
-            bar = Progress(episodes, desc=f"{suite_name} task {tid}")
-            t_task = time.time()
-            while kept < episodes and attempts < max_attempts:
-                env_seed = seed * SEED_STRIDE + attempts
-                try:
-                    data, ok = run_expert_episode(env, expert, env_seed, image_size, max_steps, post_success_steps,
-                                                  fast_render, action_noise, rng)
-                except PearlSimError:
-                    raise
-                except Exception as e:  # a sim crash fails the attempt (as in OFT's eval), not the run
-                    errors.append({"env_seed": env_seed, "error": f"{type(e).__name__}: {e}"})
-                    failed.append(env_seed)
-                    attempts += 1
-                    continue
-                steps_task += len(data["action"]) + NUM_STEPS_WAIT
-                successes += int(ok)
-                if ok or keep_failures:
-                    writer.add_episode(data, task.language)
-                    kept += 1
-                    lengths.append(int(len(data["action"])))
-                    bar.update(1, len=lengths[-1], ok=successes)
-                if not ok:
-                    failed.append(env_seed)
-                attempts += 1
-            bar.close()
-        finally:
-            try:
-                env.close()
-            except Exception:
-                pass
-        dt = time.time() - t_task
-        total_steps += steps_task
-        report["tasks"][str(tid)] = {
-            "task_id": tid, "instruction": task.language, "object": obj, "container": container, "goal": kind,
-            "kept": kept, "successes": successes, "attempts": attempts, "complete": kept >= episodes,
-            "failed_env_seeds": failed, "errors": errors,
-            "expert_success_rate": successes / attempts if attempts else None,
-            "mean_length": float(np.mean(lengths)) if lengths else None,
-            "env_steps": steps_task, "seconds": dt, "steps_per_s": steps_task / dt if dt > 0 else None,
-        }
-        if kept < episodes:
-            print(f"warning: {suite_name} task {tid}: only {kept}/{episodes} successful episodes in {attempts} attempts",
-                  file=sys.stderr)
-        write_json(report, report_path)  # partial report after each task
-    dt = time.time() - t0
+        part = parts / f"task_{tid:03d}"
+        done = part / PART_REPORT
+        if resume and done.is_file():
+            prev = json.loads(done.read_text())
+            if prev.get("settings") != settings:
+                raise PearlSimError(f"{part} was recorded with other settings ({prev.get('settings')}); "
+                                    "--overwrite starts again")
+            entry = prev["task"]
+            print(f"{suite_name} task {tid}: kept {entry['kept']} episodes from the interrupted run", file=sys.stderr)
+        else:
+            entry = _record_task(suite, suite_name, tid, goals[tid], episodes, seed, image_size, part, max_steps,
+                                 post_success_steps, max_attempts, action_noise, fast_render, keep_failures)
+            write_json({"settings": settings, "task": entry}, done)
+        report["tasks"][str(tid)] = entry
+        if not entry["complete"]:
+            print(f"warning: {suite_name} task {tid}: only {entry['kept']}/{episodes} successful episodes in "
+                  f"{entry['attempts']} attempts", file=sys.stderr)
     report["incomplete_tasks"] = [int(k) for k, v in report["tasks"].items() if not v["complete"]]
-    report.update({"seconds": dt, "env_steps": total_steps, "steps_per_s": total_steps / dt if dt > 0 else None})
-    if not writer.episodes:
-        write_json(report, report_path)
-        raise PearlSimError(f"the expert succeeded in no episode; nothing written (report: {report_path})")
+    total_steps = sum(v["env_steps"] for v in report["tasks"].values())
+    seconds = sum(v["seconds"] for v in report["tasks"].values())
+    report.update({"seconds": seconds, "wall_seconds_this_run": time.time() - t0, "env_steps": total_steps,
+                   "steps_per_s": total_steps / seconds if seconds > 0 else None})
+    finished = [parts / f"task_{tid:03d}" for tid in ids if report["tasks"][str(tid)]["kept"] > 0]
+    if not finished:
+        raise PearlSimError(f"the expert succeeded in no episode; nothing written (per-task reports: {parts})")
+    writer = LeRobotWriter(out, fps=FPS, features=libero_features(image_size), robot_type="panda", overwrite=overwrite)
+    for part in finished:
+        for frames, task in read_episodes(part):
+            writer.add_episode(frames, task)
     info = writer.finalize()
     report.update({
         "total_episodes": info["total_episodes"], "total_frames": info["total_frames"],
-        "bytes": sum(p.stat().st_size for p in Path(out).rglob("*") if p.is_file()),
+        "bytes": sum(p.stat().st_size for p in out.rglob("*") if p.is_file()),
     })
-    write_json(report, report_path)
+    write_json(report, out / "record_report.json")
+    shutil.rmtree(parts)
     return report

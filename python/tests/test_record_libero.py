@@ -201,3 +201,83 @@ def test_record_one_capped_episode(tmp_path, monkeypatch):
         np.testing.assert_array_equal(wrist, resize_image(rotate180(raw[i]["robot0_eye_in_hand_image"]), size))
         assert not np.array_equal(img, resize_image(raw[i]["agentview_image"], size))
     assert not np.array_equal(state[0], state[-1])  # the expert moved the arm
+
+
+class _FakeTask:
+    def __init__(self, tid):
+        self.name, self.language = f"task_{tid}", f"put object {tid} in the basket"
+
+
+class _FakeSuite:
+    n_tasks = 3
+
+    def get_task(self, tid):
+        return _FakeTask(tid)
+
+
+class _FakeEnv:
+    class env:  # noqa: N801 (mirrors OffScreenRenderEnv.env)
+        control_freq = 20
+
+    def close(self):
+        pass
+
+
+def _fake_recorder(monkeypatch, calls, fail_at=None):
+    """record() without LIBERO: three pick-and-place tasks whose episodes depend only on
+    (task, env seed); `fail_at` = a task id whose first episode raises KeyboardInterrupt."""
+    import pearl_sim.record_libero as rl
+
+    monkeypatch.setattr(rl, "libero_suite", lambda name: _FakeSuite())
+    monkeypatch.setattr(rl, "task_goal", lambda suite, tid: (f"obj_{tid}", "basket_1", "in"))
+    monkeypatch.setattr(rl, "make_env", lambda suite, tid: _FakeEnv())
+
+    def episode(env, expert, env_seed, image_size, *args, **kwargs):
+        tid = int(expert.obj.split("_")[1])
+        calls.append((tid, env_seed))
+        if tid == fail_at:
+            raise KeyboardInterrupt
+        g = np.random.default_rng([tid, env_seed])
+        T = 3 + tid
+        img = g.integers(0, 256, (T, image_size, image_size, 3), dtype=np.uint8)
+        data = {"observation.images.image": img, "observation.images.wrist_image": img[:, ::-1].copy(),
+                "observation.state": g.normal(size=(T, 8)).astype(np.float32),
+                "action": g.uniform(-1, 1, (T, 7)).astype(np.float32)}
+        return data, env_seed % 3 != 1  # attempt 1 of every task fails
+
+    monkeypatch.setattr(rl, "run_expert_episode", episode)
+
+
+def test_an_interrupted_recording_resumes_to_the_same_dataset(tmp_path, monkeypatch):
+    from pearl_sim.lerobot_writer import read_episodes
+    from pearl_sim.record_libero import parts_dir
+
+    calls: list = []
+    _fake_recorder(monkeypatch, calls)
+    full = record("libero_object", "0-2", 2, 0, 8, tmp_path / "full")
+    assert not parts_dir(tmp_path / "full").exists()  # merged, then removed
+    assert [(t["kept"], t["attempts"]) for t in full["tasks"].values()] == [(2, 3)] * 3
+
+    calls.clear()
+    _fake_recorder(monkeypatch, calls, fail_at=2)
+    with pytest.raises(KeyboardInterrupt):
+        record("libero_object", "0-2", 2, 0, 8, tmp_path / "ds")
+    assert (parts_dir(tmp_path / "ds") / "task_001" / "task_report.json").is_file()
+    assert not (tmp_path / "ds" / "meta").exists()
+    with pytest.raises(PearlSimError, match="--resume continues it"):
+        record("libero_object", "0-2", 2, 0, 8, tmp_path / "ds")
+    with pytest.raises(PearlSimError, match="other settings"):
+        record("libero_object", "0-2", 2, 0, 16, tmp_path / "ds", resume=True)
+
+    calls.clear()
+    _fake_recorder(monkeypatch, calls)
+    resumed = record("libero_object", "0-2", 2, 0, 8, tmp_path / "ds", resume=True)
+    assert {t for t, _ in calls} == {2}  # only the unfinished task ran again
+    assert resumed["tasks"] == {k: {**v, "seconds": resumed["tasks"][k]["seconds"],
+                                    "steps_per_s": resumed["tasks"][k]["steps_per_s"]}
+                                for k, v in full["tasks"].items()}
+    a, b = list(read_episodes(tmp_path / "full")), list(read_episodes(tmp_path / "ds"))
+    assert len(a) == len(b) == 6 and [t for _, t in a] == [t for _, t in b]
+    for (fa, _), (fb, _) in zip(a, b):
+        for k in fa:
+            np.testing.assert_array_equal(fa[k], fb[k], err_msg=k)
