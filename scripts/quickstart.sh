@@ -12,7 +12,7 @@ OUT=${OUT:-runs/quickstart}
 DATA=${DATA:-data/metaworld5}
 TASKS=${TASKS:-reach-v3,push-v3,button-press-topdown-v3,drawer-open-v3,door-open-v3}
 S=${STEPS_SCALE:-1}
-export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-1}   # candle's 2-thread training is no faster here
+export RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-2}   # an SFT step takes 0.74x the 1-thread time (docs/results.md)
 export MUJOCO_GL=${MUJOCO_GL:-egl}
 [ -x "$PEARL" ] || cargo build --release -p pearl-cli
 mkdir -p "$OUT"

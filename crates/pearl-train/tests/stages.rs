@@ -783,6 +783,44 @@ fn resume_recovers_from_an_interrupted_save() -> anyhow::Result<()> {
 /// `pearl train --horizon 20` (the study's Table 4 arms): the data's chunks and the head follow
 /// H, and the checkpoint serves 20-step chunks (runtime and server metadata).
 #[test]
+fn vision_patch_4_trains_a_16x16_grid_and_serves_it() -> anyhow::Result<()> {
+    use pearl_train::stages::sft::{train, SftOptions};
+    let (tmp, data) = fresh_dataset()?;
+    let out = tmp.path().join("sft_p4");
+    let mut a = args(&data, &out, 1);
+    a.ckpt_every = 1;
+    let o = SftOptions {
+        allow_untrained_wm: true,
+        k: Some(0),
+        vision_patch: Some(4),
+        ..SftOptions::default()
+    };
+    train(&a, &o)?;
+    let policy = pearl_runtime::Policy::from_checkpoint(&out, &Device::Cpu)?;
+    let b = &policy.config().backbone;
+    assert_eq!((b.featurizer.grid(), b.fused_featurizer.grid()), (16, 16));
+    let frame = pearl_runtime::ImageU8::new(64, 64, vec![90; 64 * 64 * 3])?;
+    let obs = policy.observation(
+        vec![frame.clone(), frame],
+        vec![0.1; 4],
+        "reach the red target",
+    );
+    let chunk = policy.act(&obs)?;
+    assert!(chunk.iter().flatten().all(|x| x.is_finite()));
+    // A patch that does not divide the image is refused with the reason, not a panic.
+    let err = train(
+        &args(&data, &tmp.path().join("p5"), 1),
+        &SftOptions {
+            vision_patch: Some(5),
+            ..o
+        },
+    )
+    .unwrap_err();
+    assert!(format!("{err:#}").contains("--vision-patch 5"), "{err:#}");
+    Ok(())
+}
+
+#[test]
 fn horizon_20_trains_and_serves_a_20_step_chunk() -> anyhow::Result<()> {
     use pearl_train::stages::sft::{train, SftOptions};
     let (tmp, data) = fresh_dataset()?;

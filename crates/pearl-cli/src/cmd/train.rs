@@ -90,6 +90,10 @@ pub struct TrainArgs {
     /// `shuffled` (another sample's) and `zeros`; the checkpoint keeps it for evaluation.
     #[arg(long)]
     pub future_control: Option<String>,
+    /// Patch size of both vision towers (small preset 8: an 8 x 8 grid per 64 px view; 4 gives
+    /// 16 x 16). Must divide the towers' image size.
+    #[arg(long)]
+    pub vision_patch: Option<usize>,
 }
 
 fn precision(name: &str) -> anyhow::Result<candle_core::DType> {
@@ -172,6 +176,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
             .as_deref()
             .map(FutureControl::parse)
             .transpose()?,
+        vision_patch: x.vision_patch,
     };
     pearl_train::stages::sft::train(&a, &o)?;
     finish(&a.out)

@@ -42,6 +42,8 @@ pub struct SftOptions {
     pub memory: Option<RefineMemory>,
     /// The future the FutureEncoder reads (ablation: shuffled or zeros).
     pub future_control: Option<FutureControl>,
+    /// Patch size of both vision towers (their token grid follows it).
+    pub vision_patch: Option<usize>,
 }
 
 impl Default for SftOptions {
@@ -56,6 +58,7 @@ impl Default for SftOptions {
             horizon: None,
             memory: None,
             future_control: None,
+            vision_patch: None,
         }
     }
 }
@@ -84,6 +87,9 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
     }
     if let Some(c) = o.future_control {
         cfg.refine.future_control = c;
+    }
+    if let Some(p) = o.vision_patch {
+        set_vision_patch(&mut cfg, p)?;
     }
     if let Some(w) = o.mse_warmup {
         cfg.training.mse_warmup_steps = w;
@@ -114,6 +120,23 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
         &args.device,
     )?;
     super::runner::run(&stage, &data, args, Optimisation::supervised(args, &cfg))
+}
+
+/// Both towers' patch size (their `(image_size / patch)^2` token grids must stay equal).
+fn set_vision_patch(cfg: &mut PearlConfig, patch: usize) -> anyhow::Result<()> {
+    for v in [
+        &mut cfg.backbone.featurizer,
+        &mut cfg.backbone.fused_featurizer,
+    ] {
+        if patch == 0 || !v.image_size.is_multiple_of(patch) {
+            anyhow::bail!(
+                "--vision-patch {patch} must divide the vision towers' image size {}",
+                v.image_size
+            );
+        }
+        v.patch = patch;
+    }
+    cfg.validate()
 }
 
 pub struct SftStage {
