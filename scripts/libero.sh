@@ -27,11 +27,11 @@ export MUJOCO_GL=${MUJOCO_GL:-egl}
 [ -x "$PEARL" ] || cargo build --release -p pearl-cli
 mkdir -p "$OUT"
 
-if [ ! -f "$DATA/meta/info.json" ]; then
+if [ ! -f "$DATA/record_report.json" ]; then  # written after the merge: the dataset is complete
   "$SIM" record-libero --suite libero_object --tasks 0-9 --episodes "$EPISODES" --seed 0 --image-size 64 \
     --out "$DATA" --resume
 fi
-if [ ! -f "$WM_DATA/meta/info.json" ]; then
+if [ ! -f "$WM_DATA/record_report.json" ]; then
   "$SIM" record-libero --suite libero_90 --tasks "$WM_TASKS" --episodes "$WM_EPISODES" --seed 1 --image-size 64 \
     --max-steps 200 --action-noise 0.05 --keep-failures --out "$WM_DATA" --resume
 fi

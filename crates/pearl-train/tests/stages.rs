@@ -780,8 +780,23 @@ fn resume_recovers_from_an_interrupted_save() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `pearl train --horizon 20` (the study's Table 4 arms): the data's chunks and the head follow
-/// H, and the checkpoint serves 20-step chunks (runtime and server metadata).
+/// The run's checkpoint through the policy runtime, one chunk on two grey 64 px frames.
+fn act_on_grey_frames(
+    out: &std::path::Path,
+) -> anyhow::Result<(pearl_runtime::Policy, Vec<Vec<f32>>)> {
+    let policy = pearl_runtime::Policy::from_checkpoint(out, &Device::Cpu)?;
+    let frame = pearl_runtime::ImageU8::new(64, 64, vec![90; 64 * 64 * 3])?;
+    let obs = policy.observation(
+        vec![frame.clone(), frame],
+        vec![0.1; 4],
+        "reach the red target",
+    );
+    let chunk = policy.act(&obs)?;
+    Ok((policy, chunk))
+}
+
+/// `pearl train --vision-patch 4`: both towers build a 16 x 16 token grid, the checkpoint's
+/// config carries it to the runtime, and a patch that does not divide the image is refused.
 #[test]
 fn vision_patch_4_trains_a_16x16_grid_and_serves_it() -> anyhow::Result<()> {
     use pearl_train::stages::sft::{train, SftOptions};
@@ -796,18 +811,10 @@ fn vision_patch_4_trains_a_16x16_grid_and_serves_it() -> anyhow::Result<()> {
         ..SftOptions::default()
     };
     train(&a, &o)?;
-    let policy = pearl_runtime::Policy::from_checkpoint(&out, &Device::Cpu)?;
+    let (policy, chunk) = act_on_grey_frames(&out)?;
     let b = &policy.config().backbone;
     assert_eq!((b.featurizer.grid(), b.fused_featurizer.grid()), (16, 16));
-    let frame = pearl_runtime::ImageU8::new(64, 64, vec![90; 64 * 64 * 3])?;
-    let obs = policy.observation(
-        vec![frame.clone(), frame],
-        vec![0.1; 4],
-        "reach the red target",
-    );
-    let chunk = policy.act(&obs)?;
-    assert!(chunk.iter().flatten().all(|x| x.is_finite()));
-    // A patch that does not divide the image is refused with the reason, not a panic.
+    assert!(!chunk.is_empty() && chunk.iter().flatten().all(|x| x.is_finite()));
     let err = train(
         &args(&data, &tmp.path().join("p5"), 1),
         &SftOptions {
@@ -820,6 +827,8 @@ fn vision_patch_4_trains_a_16x16_grid_and_serves_it() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `pearl train --horizon 20` (the study's Table 4 arms): the data's chunks and the head follow
+/// H, and the checkpoint serves 20-step chunks (runtime and server metadata).
 #[test]
 fn horizon_20_trains_and_serves_a_20_step_chunk() -> anyhow::Result<()> {
     use pearl_train::stages::sft::{train, SftOptions};
@@ -834,16 +843,9 @@ fn horizon_20_trains_and_serves_a_20_step_chunk() -> anyhow::Result<()> {
         ..SftOptions::default()
     };
     train(&a, &o)?;
-    let policy = pearl_runtime::Policy::from_checkpoint(&out, &Device::Cpu)?;
+    let (policy, chunk) = act_on_grey_frames(&out)?;
     assert_eq!(policy.config().action_head.horizon, 20);
     assert_eq!(policy.metadata().action_horizon, 20);
-    let frame = pearl_runtime::ImageU8::new(64, 64, vec![90; 64 * 64 * 3])?;
-    let obs = policy.observation(
-        vec![frame.clone(), frame],
-        vec![0.1; 4],
-        "reach the red target",
-    );
-    let chunk = policy.act(&obs)?;
     assert_eq!(chunk.len(), 20);
     assert!(chunk
         .iter()
