@@ -269,6 +269,9 @@ def test_an_interrupted_recording_resumes_to_the_same_dataset(tmp_path, monkeypa
     with pytest.raises(PearlSimError, match="other settings"):
         record("libero_object", "0-2", 2, 0, 16, tmp_path / "ds", resume=True)
 
+    # a merge that was cut short leaves an incomplete `out` beside the parts: resume redoes it
+    (tmp_path / "ds" / "meta").mkdir(parents=True)
+    (tmp_path / "ds" / "meta" / "info.json").write_text("{}")
     calls.clear()
     _fake_recorder(monkeypatch, calls)
     resumed = record("libero_object", "0-2", 2, 0, 8, tmp_path / "ds", resume=True)
