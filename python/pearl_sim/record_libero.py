@@ -15,8 +15,8 @@ dataset sees at training time exactly what `eval-libero` sends it:
     Lanczos) to `--image-size`: built by `eval_libero.libero_request`, the evaluator's own code;
   * `observation.state` = eef pos (3) + axis-angle of the eef quat (3) + gripper qpos (2);
   * `action` = 7-D `[dx, dy, dz, drx, dry, drz, gripper]`: the executed OSC_POSE delta (in
-    [-1, 1]; rotation always 0) and the gripper in the *policy* convention of OFT's LIBERO
-    RLDS data, 1 = open / 0 = close (openvla `libero_dataset_transform`: `1 - clip(a, 0, 1)`
+    [-1, 1]; rotation 0 except a turn about z when the grasp plan needs one) and the gripper
+    in the *policy* convention of OFT's LIBERO RLDS data, 1 = open / 0 = close (openvla `libero_dataset_transform`: `1 - clip(a, 0, 1)`
     of LIBERO's -1 = open / +1 = close). `eval-libero` maps it back with
     `oft_gripper_to_env` (`-sign(2x - 1)`), so the dataset stores what the policy must output;
   * task string = the task's `language`; fps 20 (LIBERO's `control_freq`).
@@ -30,7 +30,9 @@ spread is std ~0.02). Same seed, same dataset.
 
 The expert is state based: it reads `<object>_pos` and `<container>_pos` from the observation,
 the pair named by the task's BDDL goal `(In <object> <container>_contain_region)`, and picks
-its grasp height from the object's MuJoCo collision geometry (flat boxes are gripped low).
+its grasp height from the object's MuJoCo collision geometry (flat boxes are gripped low) and
+its grasp point and hand yaw from the geometry of the object and its neighbours (`plan_grasp`:
+the hand must not land on a tall neighbour).
 """
 
 from __future__ import annotations
@@ -166,7 +168,7 @@ def libero_frame(obs: dict, image_size: int) -> tuple[np.ndarray, np.ndarray, np
 
 @dataclass
 class PickPlaceExpert:
-    """Scripted pick-and-place on privileged object positions, proportional control, no rotation.
+    """Scripted pick-and-place on privileged object positions, proportional control.
 
     Phases (heights in metres, relative to the object / container body position):
     above the object (+0.12), descend to the grasp height (+0.03, but at most 0.01 under the
@@ -176,6 +178,14 @@ class PickPlaceExpert:
     +0.10 onto an object, `PLACE_DZ`), open (until the end).
     A phase ends when the eef is within `tol` (descent: `tol / 2`) of its target or after
     `phase_timeout` steps. Returns LIBERO env actions (gripper -1 = open, +1 = close).
+
+    Grasp plan: the hand is a box 0.206 m long along the fingers' opening axis (`HAND_HALF`), so
+    a tall neighbour beside the object along that axis stops the descent (the hand rests on it).
+    When `reset` gets the object's `footprint` and the `obstacles`, and the hand centred on the
+    object would come closer than `HAND_MARGIN` to one of them, `plan_grasp` moves the grasp
+    point along the object and, if that is not enough, turns the hand about z (only to yaws at
+    which the object fits between the fingers, `MAX_GRIP_WIDTH`). The turn happens in the first
+    phase, which ends only once the yaw is reached; without a plan the rotation actions stay 0.
     """
 
     obj: str
@@ -185,27 +195,39 @@ class PickPlaceExpert:
     tol: float = 0.01
     grasp_steps: int = 12
     phase_timeout: int = 80
+    yaw_gain: float = 5.0  # per radian; one unit of rotation action turns ~0.09 rad per step
+    yaw_tol: float = 0.05
 
     def __post_init__(self) -> None:
         self.reset()
 
-    def reset(self, obj_z: float | None = None, extent_z: tuple[float, float] | None = None) -> None:
-        """`extent_z` = (bottom, top) of the object and `obj_z` its body height (same time), if known."""
+    def reset(self, obj_z: float | None = None, extent_z: tuple[float, float] | None = None,
+              footprint: np.ndarray | None = None, obstacles: list[Obstacle] | None = None,
+              hand_yaw: float | None = None) -> None:
+        """`extent_z` = (bottom, top) of the object and `obj_z` its body height (same time), if known;
+        for the grasp plan, `footprint` = the object's collision-box corners in world xy relative to
+        its body position (`object_footprint`), `obstacles` the other objects relative to the same
+        position (`table_obstacles`) and `hand_yaw` the hand's (`hand_yaw_of`), all at one time."""
         self.phase, self.count = 0, 0
         self.hold: np.ndarray | None = None
         self.grasp_dz = 0.03
         if obj_z is not None and extent_z is not None:
             bottom, top = extent_z
             self.grasp_dz = max(min(obj_z + 0.03, top - 0.01), bottom + 0.01) - obj_z
+        self.yaw: float | None = None
+        self.offset = np.zeros(3)
+        if footprint is not None and obstacles and hand_yaw is not None and obj_z is not None:
+            tall = [o for o in obstacles if o.top > obj_z + self.grasp_dz + HAND_BOTTOM_OVER_EEF]
+            self.yaw, self.offset[:2] = plan_grasp(footprint, tall, hand_yaw)
 
     def _target(self, obs: dict) -> tuple[np.ndarray, float]:
         o = np.asarray(obs[f"{self.obj}_pos"], dtype=np.float64)
         c = np.asarray(obs[f"{self.container}_pos"], dtype=np.float64)
         up = np.array([0.0, 0.0, 1.0])
         if self.phase == 0:
-            return o + 0.12 * up, -1.0
+            return o + self.offset + 0.12 * up, -1.0
         if self.phase == 1:
-            return o + self.grasp_dz * up, -1.0
+            return o + self.offset + self.grasp_dz * up, -1.0
         if self.phase == 2:
             return self.hold, 1.0
         if self.phase == 3:
@@ -216,13 +238,20 @@ class PickPlaceExpert:
             return c + self.place_dz * up, 1.0
         return self.hold, -1.0
 
+    def _yaw_error(self, obs: dict) -> float:
+        if self.yaw is None:
+            return 0.0
+        return wrap_half_turn(self.yaw - hand_yaw_of(obs["robot0_eef_quat"]))
+
     def act(self, obs: dict) -> np.ndarray:
         eef = np.asarray(obs["robot0_eef_pos"], dtype=np.float64)
+        yaw_err = self._yaw_error(obs)
         while True:
             target, grip = self._target(obs)
             tol = self.tol / 2 if self.phase == 1 else self.tol
+            reached = np.linalg.norm(target - eef) < tol and (self.phase > 0 or abs(yaw_err) < self.yaw_tol)
             done = (self.count >= self.grasp_steps) if self.phase == 2 else (
-                self.phase < 6 and (np.linalg.norm(target - eef) < tol or self.count >= self.phase_timeout))
+                self.phase < 6 and (reached or self.count >= self.phase_timeout))
             if not done:
                 break
             self.phase, self.count = self.phase + 1, 0
@@ -231,8 +260,90 @@ class PickPlaceExpert:
         self.count += 1
         a = np.zeros(7)
         a[:3] = np.clip(self.gain * (target - eef), -1.0, 1.0)
+        a[5] = np.clip(self.yaw_gain * yaw_err, -1.0, 1.0)  # OSC_POSE: world-frame axis-angle
         a[6] = grip
         return a
+
+
+# The Panda hand's collision box (`gripper0_hand_collision`, half extents 0.032 x 0.047 x 0.103 m):
+# in the xy plane 0.103 m along the fingers' opening axis (the eef frame's y) and 0.032 m across.
+HAND_HALF = (0.103, 0.032)
+HAND_MARGIN = 0.01  # clearance wanted between the hand's footprint and a neighbour's
+HAND_BOTTOM_OVER_EEF = 0.03  # the hand's underside over the grasp point: lower neighbours never touch it
+MAX_GRIP_WIDTH = 0.065  # object width along the opening axis the fingers close on (Panda opens 0.08 m)
+FINGER_INSET = 0.012  # the finger pads stay this far inside the object's ends when the grasp moves
+SHIFT_STEP = 0.0025
+TURN_COST = 0.3  # metres of grasp-point shift per radian of turn: rotation-free demonstrations first
+
+
+@dataclass
+class Obstacle:
+    """Another object on the table: its xy centre (relative to the grasped object's body), footprint
+    radius and top height (world z), in metres."""
+
+    xy: np.ndarray
+    radius: float
+    top: float
+
+
+def hand_yaw_of(quat_xyzw: np.ndarray) -> float:
+    """World yaw of the hand's wide axis (the eef frame's y axis) from robosuite's xyzw eef quat."""
+    x, y, z, w = (float(v) for v in quat_xyzw)
+    return float(np.arctan2(1 - 2 * (x * x + z * z), 2 * (x * y - z * w)))  # atan2(R[1, 1], R[0, 1])
+
+
+def wrap_half_turn(a: float) -> float:
+    """An axis angle difference into [-pi/2, pi/2): the hand's axis is a line, not a direction."""
+    return float((a + np.pi / 2) % np.pi - np.pi / 2)
+
+
+def hand_clearance(centre: np.ndarray, obstacles: list[Obstacle], yaw: float) -> float:
+    """Smallest gap between the hand's footprint (at `centre`, wide axis at `yaw`) and the
+    obstacles' discs; `inf` without obstacles."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    gap = np.inf
+    for o in obstacles:
+        d = o.xy - centre
+        u, v = abs(c * d[0] + s * d[1]), abs(-s * d[0] + c * d[1])  # along / across the wide axis
+        outside = np.hypot(max(u - HAND_HALF[0], 0.0), max(v - HAND_HALF[1], 0.0))
+        gap = min(gap, outside - o.radius)
+    return float(gap)
+
+
+def plan_grasp(footprint: np.ndarray, obstacles: list[Obstacle], hand_yaw: float) -> tuple[float | None, np.ndarray]:
+    """(yaw, xy offset of the grasp point from the object's body) for the descent.
+
+    Candidates: turns of the hand on a 5-degree grid over a half turn at which the object's width
+    along the opening axis is at most `MAX_GRIP_WIDTH`, times grasp points moved along the object
+    across that axis in `SHIFT_STEP`s (finger pads `FINGER_INSET` inside its ends). The untouched
+    grasp (no turn, no offset) is kept when it clears every obstacle by `HAND_MARGIN`; otherwise
+    the clearing candidate that moves least (`TURN_COST`: a 5-degree turn weighs as much as
+    moving 2.6 cm), or the one that
+    clears most if none does. `footprint`: object corners in world xy relative to its body.
+    Returns `None` for the yaw when the hand keeps its own."""
+    pts = np.asarray(footprint, dtype=np.float64).reshape(-1, 2)
+    best, best_key = (0.0, 0.0), None
+    for turn in np.deg2rad(np.arange(-90, 90, 5)):
+        yaw = hand_yaw + turn
+        u, v = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+        along, across = pts @ u, pts @ v
+        if along.max() - along.min() > MAX_GRIP_WIDTH:
+            continue
+        lo, hi = across.min() + FINGER_INSET, across.max() - FINGER_INSET
+        steps = np.arange(np.ceil(lo / SHIFT_STEP), np.floor(hi / SHIFT_STEP) + 1) * SHIFT_STEP
+        for shift in steps if len(steps) else np.array([(lo + hi) / 2]):
+            gap = hand_clearance(shift * v, obstacles, yaw)
+            moved = TURN_COST * abs(turn) + abs(shift)
+            if turn == 0 and shift == 0 and gap >= HAND_MARGIN:
+                return None, np.zeros(2)
+            key = (gap >= HAND_MARGIN, -moved if gap >= HAND_MARGIN else gap)
+            if best_key is None or key > best_key:
+                best, best_key = (float(turn), float(shift)), key
+    if best_key is None:
+        return None, np.zeros(2)
+    turn, shift = best
+    yaw = hand_yaw + turn
+    return (yaw if turn != 0 else None), shift * np.array([-np.sin(yaw), np.cos(yaw)])
 
 
 # --------------------------------------------------------------------------------------
@@ -240,25 +351,68 @@ class PickPlaceExpert:
 # --------------------------------------------------------------------------------------
 
 
-def object_extent_z(env, name: str) -> tuple[float, float]:
-    """(bottom, top) world z of an object's collision geoms (MuJoCo's per-geom local AABBs)."""
+def _collision_geoms(env, name: str) -> list[int]:
+    """Ids of the colliding geoms under an object's root body; a clear error when it has none."""
     sim = env.env.sim
-    m, d = sim.model._model, sim.data._data
+    m = sim.model._model
     root = sim.model.body_name2id(env.env.objects_dict[name].root_body)
-    lo, hi = np.inf, -np.inf
+    out = []
     for g in range(m.ngeom):
         b = int(m.geom_bodyid[g])
         while b not in (0, root):
             b = int(m.body_parentid[b])
-        if b != root or not (m.geom_contype[g] or m.geom_conaffinity[g]):
-            continue
+        if b == root and (m.geom_contype[g] or m.geom_conaffinity[g]):
+            out.append(g)
+    if not out:
+        raise PearlSimError(f"object {name!r} has no collision geometry")
+    return out
+
+
+def object_aabb(env, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """World (min, max) corners of an object's collision geoms (MuJoCo's per-geom local AABBs)."""
+    sim = env.env.sim
+    m, d = sim.model._model, sim.data._data
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for g in _collision_geoms(env, name):
         c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
         rot = d.geom_xmat[g].reshape(3, 3)
-        z, hz = float(d.geom_xpos[g][2] + rot[2] @ c), float(np.abs(rot[2]) @ h)
-        lo, hi = min(lo, z - hz), max(hi, z + hz)
-    if not np.isfinite(lo):
-        raise PearlSimError(f"object {name!r} has no collision geometry")
+        centre, half = d.geom_xpos[g] + rot @ c, np.abs(rot) @ h
+        lo, hi = np.minimum(lo, centre - half), np.maximum(hi, centre + half)
     return lo, hi
+
+
+def object_extent_z(env, name: str) -> tuple[float, float]:
+    """(bottom, top) world z of an object's collision geometry."""
+    lo, hi = object_aabb(env, name)
+    return float(lo[2]), float(hi[2])
+
+
+def object_footprint(env, name: str, origin: np.ndarray) -> np.ndarray:
+    """The corners of an object's collision boxes (MuJoCo's per-geom local AABBs) in world xy,
+    relative to `origin` (its body position): (8 * geoms, 2)."""
+    sim = env.env.sim
+    m, d = sim.model._model, sim.data._data
+    signs = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=np.float64)
+    pts = []
+    for g in _collision_geoms(env, name):
+        c, h = m.geom_aabb[g, :3], m.geom_aabb[g, 3:]
+        rot = d.geom_xmat[g].reshape(3, 3)
+        pts.append((d.geom_xpos[g] + (c + signs * h) @ rot.T)[:, :2] - np.asarray(origin, dtype=np.float64)[:2])
+    return np.concatenate(pts)
+
+
+def table_obstacles(env, exclude: tuple[str, ...], origin: np.ndarray) -> list[Obstacle]:
+    """Every other object as an `Obstacle` relative to `origin` (xy): a disc at its xy AABB's
+    centre whose radius is the mean of the AABB's two half sizes (a can's own radius; a box's
+    between in- and circumcircle)."""
+    out = []
+    for name in env.env.objects_dict:
+        if name in exclude:
+            continue
+        lo, hi = object_aabb(env, name)
+        half = (hi[:2] - lo[:2]) / 2
+        out.append(Obstacle(xy=(lo[:2] + hi[:2]) / 2 - np.asarray(origin, dtype=np.float64)[:2], radius=float((half.min() + half.max()) / 2), top=float(hi[2])))
+    return out
 
 
 def make_env(suite, task_id: int):
@@ -288,7 +442,9 @@ def run_expert_episode(env, expert: PickPlaceExpert, env_seed: int, image_size: 
     missing = [k for k in (f"{expert.obj}_pos", f"{expert.container}_pos") if k not in obs]
     if missing:
         raise PearlSimError(f"the observation has no {missing}: the expert needs both positions")
-    expert.reset(float(obs[f"{expert.obj}_pos"][2]), object_extent_z(env, expert.obj))
+    o = obs[f"{expert.obj}_pos"]
+    expert.reset(float(o[2]), object_extent_z(env, expert.obj), object_footprint(env, expert.obj, o),
+                 table_obstacles(env, (expert.obj, expert.container), o), hand_yaw_of(obs["robot0_eef_quat"]))
     images, wrists, states, actions = [], [], [], []
     success_at = None
     for t in range(max_steps):
@@ -345,6 +501,7 @@ def _record_task(suite, suite_name: str, tid: int, goal: tuple[str, str, str], e
         expert = PickPlaceExpert(obj, container, place_dz=PLACE_DZ[kind])
         rng = np.random.default_rng([seed, zlib.crc32(task.name.encode())]) if action_noise > 0 else None
         kept, attempts, successes, failed, errors, lengths, steps_task = 0, 0, 0, [], [], [], 0
+        moved, turned = 0, 0  # attempts whose grasp plan moved the grasp point / turned the hand
         bar = Progress(episodes, desc=f"{suite_name} task {tid}")
         while kept < episodes and attempts < max_attempts:
             env_seed = seed * SEED_STRIDE + attempts
@@ -360,6 +517,8 @@ def _record_task(suite, suite_name: str, tid: int, goal: tuple[str, str, str], e
                 continue
             steps_task += len(data["action"]) + NUM_STEPS_WAIT
             successes += int(ok)
+            moved += int(bool(np.any(expert.offset)))
+            turned += int(expert.yaw is not None)
             if ok or keep_failures:
                 writer.add_episode(data, task.language)
                 kept += 1
@@ -380,7 +539,7 @@ def _record_task(suite, suite_name: str, tid: int, goal: tuple[str, str, str], e
     return {
         "task_id": tid, "instruction": task.language, "object": obj, "container": container, "goal": kind,
         "kept": kept, "successes": successes, "attempts": attempts, "complete": kept >= episodes,
-        "failed_env_seeds": failed, "errors": errors,
+        "failed_env_seeds": failed, "errors": errors, "grasp_moved": moved, "grasp_turned": turned,
         "expert_success_rate": successes / attempts if attempts else None,
         "mean_length": float(np.mean(lengths)) if lengths else None,
         "env_steps": steps_task, "seconds": dt, "steps_per_s": steps_task / dt if dt > 0 else None,

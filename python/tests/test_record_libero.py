@@ -10,8 +10,14 @@ from pearl_sim.common import PearlSimError, decode_png, oft_gripper_to_env, resi
 from pearl_sim.eval_libero import libero_state
 from pearl_sim.record_libero import (
     ACTION_NAMES,
+    HAND_MARGIN,
+    MAX_GRIP_WIDTH,
     STATE_NAMES,
+    Obstacle,
     PickPlaceExpert,
+    hand_clearance,
+    hand_yaw_of,
+    plan_grasp,
     env_gripper_to_dataset,
     libero_features,
     libero_frame,
@@ -106,6 +112,48 @@ def test_expert_phases_on_a_point_mass():
     assert g[0] == -1 and g[-1] == -1 and (g == 1).sum() > 12  # open, close while carrying, open
     assert ex.phase == 6
     assert np.linalg.norm(objp[:2] - basket[:2]) < 0.02 and abs(eef[2] - (basket[2] + 0.15)) < 0.02
+
+
+def _box(half_x: float, half_y: float) -> np.ndarray:
+    return np.array([[sx * half_x, sy * half_y] for sx in (-1, 1) for sy in (-1, 1)])
+
+
+def test_hand_yaw_of_reads_the_eef_y_axis():
+    """LIBERO's start pose (eef quat ~ (1, 0, 0, 0)) has the wide axis along -y; a quarter turn
+    about z moves it to +x."""
+    assert abs(abs(hand_yaw_of(np.array([1.0, 0.0, 0.0, 0.0]))) - np.pi / 2) < 1e-9
+    q = np.array([np.cos(np.pi / 4), np.sin(np.pi / 4), 0.0, 0.0])  # (1, 0, 0, 0) turned 90 deg about z
+    assert abs(hand_yaw_of(q)) < 1e-9 or abs(abs(hand_yaw_of(q)) - np.pi) < 1e-9
+
+
+def test_grasp_plan_keeps_a_clear_grasp_and_moves_off_a_neighbour():
+    """Cream cheese on LIBERO-Object (an 8.2 x 4.2 cm box, gripped across its width) with the
+    tomato-sauce can 10 cm away along the opening axis: the hand centred on the box would sit on
+    the can, so the grasp point moves along the box; far neighbours change nothing."""
+    box, can = _box(0.041, 0.021), Obstacle(xy=np.array([0.047, -0.096]), radius=0.031, top=0.076)
+    yaw = -np.pi / 2  # wide axis along y
+    assert plan_grasp(box, [], yaw)[0] is None and not plan_grasp(box, [], yaw)[1].any()
+    far = Obstacle(xy=np.array([0.0, 0.3]), radius=0.03, top=0.1)
+    assert plan_grasp(box, [far], yaw)[0] is None and not plan_grasp(box, [far], yaw)[1].any()
+    assert hand_clearance(np.zeros(2), [can], yaw) < 0
+    turn, offset = plan_grasp(box, [can], yaw)
+    assert turn is None  # moving along the box is the smaller change
+    assert offset[0] < 0 and abs(offset[1]) < 1e-9 and abs(offset[0]) <= 0.041 - 0.012
+    assert hand_clearance(offset, [can], yaw) >= HAND_MARGIN
+
+
+def test_grasp_plan_turns_the_hand_when_moving_is_not_enough():
+    """A can between two neighbours on the opening axis: no grasp point along a 3 cm can clears
+    them, a turn does, and the planned yaw grips the box across at most MAX_GRIP_WIDTH."""
+    can = _box(0.015, 0.015)
+    sides = [Obstacle(xy=np.array([0.0, y]), radius=0.03, top=0.1) for y in (-0.1, 0.1)]
+    yaw = -np.pi / 2
+    assert hand_clearance(np.zeros(2), sides, yaw) < 0
+    turn, offset = plan_grasp(can, sides, yaw)
+    assert turn is not None and hand_clearance(offset, sides, turn) >= HAND_MARGIN
+    long_box = _box(0.045, 0.015)  # 9 cm along x: a turn would close the fingers on 9 cm
+    turn, _ = plan_grasp(long_box, sides, yaw)
+    assert turn is None or 2 * 0.045 * abs(np.cos(turn)) + 2 * 0.015 * abs(np.sin(turn)) <= MAX_GRIP_WIDTH + 1e-9
 
 
 @pytest.mark.parametrize("kw, msg", [

@@ -827,10 +827,11 @@ fn vision_patch_4_trains_a_16x16_grid_and_serves_it() -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `pearl train --horizon 20` (the study's Table 4 arms): the data's chunks and the head follow
-/// H, and the checkpoint serves 20-step chunks (runtime and server metadata).
+/// `pearl train --horizon 20 --proprio-history 1` (the study's Table 4 arms; the copycat control):
+/// the data's chunks and the head follow H, the data's and encoder's history follow P, and the
+/// checkpoint serves 20-step chunks from one state (runtime and server metadata); 0 is refused.
 #[test]
-fn horizon_20_trains_and_serves_a_20_step_chunk() -> anyhow::Result<()> {
+fn horizon_20_and_history_1_train_and_serve() -> anyhow::Result<()> {
     use pearl_train::stages::sft::{train, SftOptions};
     let (tmp, data) = fresh_dataset()?;
     let out = tmp.path().join("sft_h20");
@@ -840,12 +841,14 @@ fn horizon_20_trains_and_serves_a_20_step_chunk() -> anyhow::Result<()> {
         allow_untrained_wm: true,
         k: Some(1),
         horizon: Some(20),
+        proprio_history: Some(1),
         ..SftOptions::default()
     };
     train(&a, &o)?;
     let (policy, chunk) = act_on_grey_frames(&out)?;
     assert_eq!(policy.config().action_head.horizon, 20);
     assert_eq!(policy.metadata().action_horizon, 20);
+    assert_eq!(policy.metadata().history, 1);
     assert_eq!(chunk.len(), 20);
     assert!(chunk
         .iter()
@@ -860,5 +863,14 @@ fn horizon_20_trains_and_serves_a_20_step_chunk() -> anyhow::Result<()> {
     )
     .unwrap_err();
     assert!(format!("{err:#}").contains("--horizon"), "{err:#}");
+    let err = train(
+        &args(&data, &tmp.path().join("p0"), 1),
+        &SftOptions {
+            proprio_history: Some(0),
+            ..o
+        },
+    )
+    .unwrap_err();
+    assert!(format!("{err:#}").contains("--proprio-history"), "{err:#}");
     Ok(())
 }

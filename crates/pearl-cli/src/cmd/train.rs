@@ -94,6 +94,10 @@ pub struct TrainArgs {
     /// 16 x 16). Must divide the towers' image size.
     #[arg(long)]
     pub vision_patch: Option<usize>,
+    /// Proprio states per query (paper 8; 1 = the current state only). The checkpoint keeps
+    /// it, and the server keeps that many per session.
+    #[arg(long)]
+    pub proprio_history: Option<usize>,
 }
 
 fn precision(name: &str) -> anyhow::Result<candle_core::DType> {
@@ -177,6 +181,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
             .map(FutureControl::parse)
             .transpose()?,
         vision_patch: x.vision_patch,
+        proprio_history: x.proprio_history,
     };
     pearl_train::stages::sft::train(&a, &o)?;
     finish(&a.out)

@@ -44,6 +44,8 @@ pub struct SftOptions {
     pub future_control: Option<FutureControl>,
     /// Patch size of both vision towers (their token grid follows it).
     pub vision_patch: Option<usize>,
+    /// Proprio states per query P (the data's history window and the encoder's input follow it).
+    pub proprio_history: Option<usize>,
 }
 
 impl Default for SftOptions {
@@ -59,6 +61,7 @@ impl Default for SftOptions {
             memory: None,
             future_control: None,
             vision_patch: None,
+            proprio_history: None,
         }
     }
 }
@@ -81,6 +84,13 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
         }
         cfg.action_head.horizon = h;
         data.spec.horizon = h;
+    }
+    if let Some(p) = o.proprio_history {
+        if p == 0 {
+            anyhow::bail!("--proprio-history must be at least 1");
+        }
+        cfg.proprio.history = p;
+        data.spec.history = p;
     }
     if let Some(m) = o.memory {
         cfg.refine.memory = m;
