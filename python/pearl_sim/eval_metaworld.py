@@ -24,7 +24,14 @@ from .common import (
     write_json,
 )
 from .common import eval_summary, runs_summary  # the results JSON's summaries
-from .metaworld_env import DEFAULT_CAMERA, MAX_EPISODE_STEPS, MetaWorldSim, instruction_for, proprio_from_obs
+from .metaworld_env import (
+    DEFAULT_CAMERA,
+    GOAL_MARKER_RADIUS,
+    MAX_EPISODE_STEPS,
+    MetaWorldSim,
+    instruction_for,
+    proprio_from_obs,
+)
 
 
 def metaworld_request(frame, prompt: str, reset: bool, history: list[np.ndarray] | None = None) -> dict[str, Any]:
@@ -79,7 +86,7 @@ def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, rep
 
 def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, image_size: int, replan_steps: int,
              out: Path, video_dir: Path | None = None, camera: str = DEFAULT_CAMERA,
-             max_steps: int = MAX_EPISODE_STEPS) -> dict[str, Any]:
+             max_steps: int = MAX_EPISODE_STEPS, goal_marker: float = GOAL_MARKER_RADIUS) -> dict[str, Any]:
     if not tasks:
         raise PearlSimError("no tasks given")
     if max_steps <= 0 or max_steps > MAX_EPISODE_STEPS:
@@ -92,12 +99,12 @@ def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, i
             "benchmark": "metaworld-v3",
             "server": {"host": host, "port": port, "metadata": _plain(metadata)},
             "config": {"tasks": tasks, "episodes": episodes, "seed": seed, "image_size": image_size, "camera": camera,
-                       "replan_steps": replan_steps, "max_steps": max_steps},
+                       "goal_marker": goal_marker, "replan_steps": replan_steps, "max_steps": max_steps},
             "tasks": {},
         }
         t0 = time.time()
         for task in tasks:
-            sim = MetaWorldSim(task, seed, image_size=image_size, camera=camera)
+            sim = MetaWorldSim(task, seed, image_size=image_size, camera=camera, goal_marker=goal_marker)
             eps = []
             bar = Progress(episodes, desc=f"eval {task}")
             try:

@@ -26,6 +26,10 @@ DEFAULT_CAMERA = "corner"
 WRIST_CAMERA = "gripperPOV"
 # Meta-World's fixed "corner*" cameras render upside down; rotate them by 180 degrees.
 ROTATE_180_CAMERAS = {"corner", "corner2", "corner3", "corner4"}
+# Radius of the rendered goal marker (the `goal` site: visual only, no physics). Meta-World's
+# 0.02 m covers 1-4 pixels of the 64 px corner view (reach, push: measured over 10 episodes), so
+# the goal is barely in the image; at 0.04 m it covers 7-12. Recorder and evaluator share it.
+GOAL_MARKER_RADIUS = 0.04
 
 PROPRIO_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
 ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
@@ -162,9 +166,12 @@ class MetaWorldSim:
     """
 
     def __init__(self, task: str, seed: int, image_size: int = 64, camera: str = DEFAULT_CAMERA,
-                 wrist_camera: str = WRIST_CAMERA, fast_render: bool = True):
+                 wrist_camera: str = WRIST_CAMERA, fast_render: bool = True,
+                 goal_marker: float = GOAL_MARKER_RADIUS):
         if image_size < 8 or image_size > 1024:
             raise PearlSimError(f"image size must be in [8, 1024], got {image_size}")
+        if not 0.0 < goal_marker <= 0.2:
+            raise PearlSimError(f"goal marker radius must be in (0, 0.2] m, got {goal_marker}")
         import mujoco
 
         self._mujoco = mujoco
@@ -177,6 +184,10 @@ class MetaWorldSim:
         for cam in (camera, wrist_camera):
             if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, cam) < 0:
                 raise PearlSimError(f"Meta-World model has no camera {cam!r}")
+        goal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        if goal >= 0:  # tasks without a goal site (button-press-topdown) render unchanged
+            model.site_size[goal][0] = goal_marker
+        self.goal_marker = goal_marker
         if fast_render:
             # Anti-aliasing off: multisampling is read when the GL context is made, so set it first.
             model.vis.quality.offsamples = 0

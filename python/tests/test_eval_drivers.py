@@ -43,6 +43,36 @@ def test_eval_metaworld_protocol(tmp_path):
 
 
 @requires_metaworld
+def test_goal_marker_is_visible_and_shared_by_recorder_and_evaluator(tmp_path):
+    """The goal site renders at GOAL_MARKER_RADIUS by default (more goal pixels than
+    Meta-World's 0.02 m in the same episode), the evaluator's JSON says which radius it
+    rendered, and a radius out of range is refused."""
+    import mujoco
+
+    from pearl_sim.eval_metaworld import evaluate
+    from pearl_sim.metaworld_env import GOAL_MARKER_RADIUS, MetaWorldSim
+
+    def goal_pixels(radius):
+        sim = MetaWorldSim("reach-v3", 1000, image_size=64, goal_marker=radius)
+        m = sim.env.model
+        g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_SITE, "goal")
+        assert m.site_size[g][0] == radius
+        sim.reset(0)
+        m.site_rgba[g] = [0, 0, 1, 1]  # pure blue: nothing else in the scene is
+        img = sim.render(sim.camera).astype(int)
+        sim.close()
+        return int(((img[..., 2] > 150) & (img[..., 0] < 60) & (img[..., 1] < 60)).sum())
+
+    assert goal_pixels(GOAL_MARKER_RADIUS) > 2 * goal_pixels(0.02) > 0
+    with pytest.raises(PearlSimError, match="goal marker"):
+        MetaWorldSim("reach-v3", 1000, goal_marker=0.0)
+    with FakePolicyServer(action_dim=4, horizon=8) as srv:
+        evaluate("127.0.0.1", srv.port, ["reach-v3"], 1, 1000, 32, 0, tmp_path / "r.json", max_steps=8,
+                 goal_marker=0.03)
+    assert json.loads((tmp_path / "r.json").read_text())["config"]["goal_marker"] == 0.03
+
+
+@requires_metaworld
 def test_eval_metaworld_bad_reply_is_a_clear_error(tmp_path):
     from pearl_sim.eval_metaworld import evaluate
 
