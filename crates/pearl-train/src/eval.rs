@@ -53,6 +53,9 @@ pub struct SimEval {
     pub sim_seed: u64,
     /// Actions executed per chunk (0: the whole chunk; Meta-World).
     pub replan_steps: usize,
+    /// Rendered radius of Meta-World's goal marker in metres (`None`: the driver's default,
+    /// 0.04; recordings made before it existed used Meta-World's 0.02).
+    pub goal_marker: Option<f64>,
     /// Output directory: `eval_<sim>.json` (the driver's results) and `eval_<sim>.png`.
     pub out: PathBuf,
     /// The `pearl-sim` driver (default: [`default_driver`]).
@@ -152,6 +155,9 @@ impl SimEval {
             .arg(results);
         if self.sim == Simulator::MetaWorld {
             cmd.args(["--replan-steps", &self.replan_steps.to_string()]);
+            if let Some(r) = self.goal_marker {
+                cmd.args(["--goal-marker", &r.to_string()]);
+            }
         }
         if let Some(v) = &self.video_dir {
             cmd.arg("--video-dir").arg(v);
@@ -163,6 +169,9 @@ impl SimEval {
 /// Serve `policy` on `e.host:e.port`, run the simulator driver against it, then read its
 /// results and draw the bar chart (titled `title`) into `e.out`.
 pub fn run(policy: Arc<dyn PolicyRunner>, e: &SimEval, title: &str) -> anyhow::Result<EvalReport> {
+    if e.goal_marker.is_some() && e.sim != Simulator::MetaWorld {
+        anyhow::bail!("--goal-marker is a Meta-World render setting (--sim metaworld)");
+    }
     std::fs::create_dir_all(&e.out)?;
     let results = e.out.join(format!("eval_{}.json", e.sim.name()));
     let rt = tokio::runtime::Runtime::new()?;
@@ -271,6 +280,7 @@ mod tests {
             suite: "libero_object".into(),
             sim_seed: 1000,
             replan_steps: 4,
+            goal_marker: None,
             out: PathBuf::from("out"),
             driver: Some(PathBuf::from("drv")),
             video_dir: None,
@@ -288,6 +298,10 @@ mod tests {
             args(&e).join(" "),
             "eval-metaworld --tasks reach-v3 --episodes 2 --seed 1000 --host 127.0.0.1 --port 9 --out r.json --replan-steps 4"
         );
+        e.goal_marker = Some(0.02);
+        assert!(args(&e)
+            .join(" ")
+            .ends_with("--replan-steps 4 --goal-marker 0.02"));
         e.sim = Simulator::Libero;
         e.video_dir = Some(PathBuf::from("v"));
         assert_eq!(

@@ -858,7 +858,7 @@ fn horizon_20_and_history_1_train_and_serve() -> anyhow::Result<()> {
         &args(&data, &tmp.path().join("h0"), 1),
         &SftOptions {
             horizon: Some(0),
-            ..o
+            ..o.clone()
         },
     )
     .unwrap_err();

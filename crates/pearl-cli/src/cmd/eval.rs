@@ -31,6 +31,10 @@ pub struct EvalArgs {
     /// Actions executed per chunk (0: the whole chunk).
     #[arg(long, default_value_t = 0)]
     pub replan_steps: usize,
+    /// Meta-World goal-marker radius in metres, as the policy's recording rendered it
+    /// (default: the driver's 0.04; recordings older than that setting used 0.02).
+    #[arg(long)]
+    pub goal_marker: Option<f64>,
     /// Output directory (results JSON, bar chart).
     #[arg(long)]
     pub out: PathBuf,
@@ -52,6 +56,7 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         suite: a.suite,
         sim_seed: a.sim_seed,
         replan_steps: a.replan_steps,
+        goal_marker: a.goal_marker,
         out: a.out,
         driver: a.driver,
         video_dir: a.video_dir,
