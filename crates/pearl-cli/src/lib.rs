@@ -32,6 +32,9 @@ pub enum Command {
     WmEval(cmd::wm_eval::WmEvalArgs),
     /// Supervised PearlVLA training (paper Sec. 3.4).
     Train(cmd::train::TrainArgs),
+    /// What a trained policy reads: its action chunks on a dataset's recorded frames against
+    /// the demonstrations', with the images or the proprio history swapped between episodes.
+    Probe(cmd::probe::ProbeArgs),
     /// Train the learned reward scorer (CRG-PRL's CPU default) on a dataset.
     TrainReward(cmd::train_reward::TrainRewardArgs),
     /// CRG-PRL reinforcement of a supervised checkpoint's refinement (paper Sec. 3.5).
@@ -62,6 +65,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::TrainWm(a) => cmd::train::run_wm(a),
         Command::Train(a) => cmd::train::run_sft(a),
         Command::WmEval(a) => cmd::wm_eval::run(a),
+        Command::Probe(a) => cmd::probe::run(a),
         Command::Plot(a) => cmd::plot::run(a),
         Command::Bench(a) => cmd::bench::run(a),
         Command::Study(a) => cmd::study::run(a),

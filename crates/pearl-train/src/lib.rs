@@ -10,6 +10,7 @@ pub mod imagery;
 pub mod losses;
 pub mod metrics;
 pub mod plot;
+pub mod probe;
 pub mod progress;
 pub mod stages;
 pub mod study;

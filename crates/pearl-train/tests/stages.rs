@@ -874,3 +874,55 @@ fn horizon_20_and_history_1_train_and_serve() -> anyhow::Result<()> {
     assert!(format!("{err:#}").contains("--proprio-history"), "{err:#}");
     Ok(())
 }
+
+/// `pearl probe` on a trained checkpoint: one row per task and point, the expert's spread
+/// computed from the dataset's own action rows (the chunk of H = 8 from frame 0 / 5 of each
+/// episode), and every ratio finite; a dataset without two episodes of a task is refused.
+#[test]
+fn probe_reports_per_task_spreads_from_the_recorded_frames() -> anyhow::Result<()> {
+    use pearl_train::probe::{probe, ProbePoint};
+    use pearl_train::stages::sft::{train, SftOptions};
+    let (tmp, data) = fresh_dataset()?;
+    let out = tmp.path().join("sft_probe");
+    let o = SftOptions {
+        allow_untrained_wm: true,
+        k: Some(0),
+        ..SftOptions::default()
+    };
+    train(&args(&data, &out, 2), &o)?;
+    let policy = pearl_runtime::Policy::from_checkpoint(&out, &Device::Cpu)?;
+    let ds = pearl_data::LeRobotDataset::open(&data)?;
+    let rows = probe(&policy, &ds, &[ProbePoint::Start, ProbePoint::Middle], 20)?;
+    assert_eq!(rows.len(), 4);
+    for r in &rows {
+        assert_eq!(r.episodes, 2);
+        for x in [r.spread_ratio, r.image_swap, r.history_swap, r.mae] {
+            assert!(x.is_finite() && x >= 0.0, "{r:?}");
+        }
+    }
+    // Reach = episodes 0 and 2 (rows 0.. and 20..); frame 0 / frame 5, chunks of up to 8.
+    let (_, actions) = ds.numeric("action")?;
+    for (point, t) in [(ProbePoint::Start, 0usize), (ProbePoint::Middle, 5)] {
+        let mean = |from: usize, k: usize| -> f64 {
+            let n = 8.min(10 - t);
+            (0..n)
+                .map(|i| actions[(from + t + i) * 4 + k] as f64)
+                .sum::<f64>()
+                / n as f64
+        };
+        let r = rows
+            .iter()
+            .find(|r| r.task == "reach the red target" && r.point == point)
+            .unwrap();
+        for k in 0..4 {
+            let want = (mean(0, k) - mean(20, k)).abs() / 2.0;
+            assert!(
+                (r.expert_std[k] - want).abs() < 1e-6,
+                "{point:?} dim {k}: {r:?}"
+            );
+        }
+    }
+    let err = probe(&policy, &ds, &[ProbePoint::Start], 1).unwrap_err();
+    assert!(format!("{err:#}").contains("two episodes"), "{err:#}");
+    Ok(())
+}

@@ -5,6 +5,7 @@ pub mod data;
 pub mod eval;
 pub mod info;
 pub mod plot;
+pub mod probe;
 pub mod rl;
 pub mod serve;
 pub mod study;
