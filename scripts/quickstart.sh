@@ -30,5 +30,5 @@ fi
   --val-every 100 --ckpt-every 200 --out "$OUT/sft" --world-model "$WM"
 "$PEARL" plot "$OUT/sft" > /dev/null
 "$PEARL" eval --checkpoint "$OUT/sft" --sim metaworld --tasks "$TASKS" --episodes "${EPISODES:-10}" \
-  --sim-seed 1000 --out "$OUT/eval" --port 0
+  --sim-seed 1000 --out "$OUT/eval" --port 0 --recording "$DATA"
 echo "results: $OUT/eval/eval_metaworld.{json,png}; world model: $OUT/wm_eval/; curves: $OUT/sft/plots/"

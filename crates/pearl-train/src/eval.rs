@@ -127,6 +127,19 @@ pub fn task_results(v: &serde_json::Value) -> Vec<TaskResult> {
         .collect()
 }
 
+/// The Meta-World goal-marker radius a dataset was rendered with, from the recorder's
+/// `recording_report.json` (a report without the key predates the setting: Meta-World's
+/// 0.02 m); `None` without a readable report (the driver's default).
+pub fn recorded_goal_marker(dataset: &Path) -> Option<f64> {
+    let text = std::fs::read_to_string(dataset.join("recording_report.json")).ok()?;
+    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
+    Some(
+        v.get("goal_marker")
+            .and_then(|r| r.as_f64())
+            .unwrap_or(0.02),
+    )
+}
+
 impl SimEval {
     /// The driver's command line against a server on `port`, writing `results`.
     fn driver_command(&self, port: u16, results: &Path) -> tokio::process::Command {
@@ -268,6 +281,23 @@ mod tests {
         assert!(task_results(&serde_json::json!({})).is_empty());
         assert!("mujoco".parse::<Simulator>().is_err());
         assert_eq!("libero".parse::<Simulator>().unwrap(), Simulator::Libero);
+    }
+
+    /// The marker radius comes from the dataset's recording report: the recorded value, 0.02
+    /// for a report that predates the setting, `None` (the driver's default) without a report.
+    #[test]
+    fn goal_marker_follows_the_recording_report() -> anyhow::Result<()> {
+        let tmp = tempfile::tempdir()?;
+        let ds = tmp.path();
+        assert_eq!(recorded_goal_marker(ds), None);
+        std::fs::write(ds.join("recording_report.json"), r#"{"seed": 0}"#)?;
+        assert_eq!(recorded_goal_marker(ds), Some(0.02));
+        std::fs::write(
+            ds.join("recording_report.json"),
+            r#"{"seed": 0, "goal_marker": 0.04}"#,
+        )?;
+        assert_eq!(recorded_goal_marker(ds), Some(0.04));
+        Ok(())
     }
 
     /// The driver's command line: the flags `python/pearl_sim/cli.py` reads.

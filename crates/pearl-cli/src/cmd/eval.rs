@@ -4,6 +4,7 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use anyhow::Context;
 use clap::Args;
 use pearl_train::eval::SimEval;
 
@@ -32,9 +33,13 @@ pub struct EvalArgs {
     #[arg(long, default_value_t = 0)]
     pub replan_steps: usize,
     /// Meta-World goal-marker radius in metres, as the policy's recording rendered it
-    /// (default: the driver's 0.04; recordings older than that setting used 0.02).
+    /// (default: the one `--recording` gives, else the driver's 0.04).
     #[arg(long)]
     pub goal_marker: Option<f64>,
+    /// The Meta-World dataset the policy was trained on: its `recording_report.json` gives the
+    /// render settings to evaluate with (the goal marker; 0.02 m for recordings that predate it).
+    #[arg(long)]
+    pub recording: Option<PathBuf>,
     /// Output directory (results JSON, bar chart).
     #[arg(long)]
     pub out: PathBuf,
@@ -56,7 +61,18 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         suite: a.suite,
         sim_seed: a.sim_seed,
         replan_steps: a.replan_steps,
-        goal_marker: a.goal_marker,
+        goal_marker: match (a.goal_marker, &a.recording) {
+            (Some(r), _) => Some(r),
+            (None, Some(ds)) => Some(pearl_train::eval::recorded_goal_marker(ds).with_context(
+                || {
+                    format!(
+                        "--recording {}: no readable recording_report.json",
+                        ds.display()
+                    )
+                },
+            )?),
+            (None, None) => None,
+        },
         out: a.out,
         driver: a.driver,
         video_dir: a.video_dir,

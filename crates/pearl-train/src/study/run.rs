@@ -277,23 +277,10 @@ fn eval_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     if let Some(c) = &arm.eval_future_control {
         a.extend(["--future-control".into(), c.clone()]);
     }
-    if let Some(r) = recorded_goal_marker(&study.dataset) {
+    if let Some(r) = crate::eval::recorded_goal_marker(&study.dataset) {
         a.extend(["--goal-marker".into(), r.to_string()]);
     }
     a
-}
-
-/// The Meta-World goal-marker radius the study's dataset was rendered with, from the
-/// recorder's `recording_report.json` (a report without the key predates the setting:
-/// Meta-World's 0.02 m); `None` without a report (the driver's default).
-fn recorded_goal_marker(dataset: &Path) -> Option<f64> {
-    let text = std::fs::read_to_string(dataset.join("recording_report.json")).ok()?;
-    let v: serde_json::Value = serde_json::from_str(&text).ok()?;
-    Some(
-        v.get("goal_marker")
-            .and_then(|r| r.as_f64())
-            .unwrap_or(0.02),
-    )
 }
 
 /// One child command an arm still needs.
@@ -599,26 +586,4 @@ pub fn run_arms(exe: &Path, out: &Path, study: &StudyConfig) -> anyhow::Result<(
         anyhow::bail!("{} arm(s) failed:\n{}", list.len(), list.join("\n"));
     }
     Ok(())
-}
-
-#[cfg(test)]
-mod tests {
-    use super::recorded_goal_marker;
-
-    /// The marker radius comes from the dataset's recording report: the recorded value, 0.02
-    /// for a report that predates the setting, `None` (the driver's default) without a report.
-    #[test]
-    fn goal_marker_follows_the_recording_report() -> anyhow::Result<()> {
-        let tmp = tempfile::tempdir()?;
-        let ds = tmp.path();
-        assert_eq!(recorded_goal_marker(ds), None);
-        std::fs::write(ds.join("recording_report.json"), r#"{"seed": 0}"#)?;
-        assert_eq!(recorded_goal_marker(ds), Some(0.02));
-        std::fs::write(
-            ds.join("recording_report.json"),
-            r#"{"seed": 0, "goal_marker": 0.04}"#,
-        )?;
-        assert_eq!(recorded_goal_marker(ds), Some(0.04));
-        Ok(())
-    }
 }
