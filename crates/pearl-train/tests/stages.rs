@@ -926,3 +926,30 @@ fn probe_reports_per_task_spreads_from_the_recorded_frames() -> anyhow::Result<(
     assert!(format!("{err:#}").contains("two episodes"), "{err:#}");
     Ok(())
 }
+
+/// `--no-augment`: every training sample holds exactly the evaluation preprocessing of its frame
+/// (the server's centre crop); with OFT's augmentation none does.
+#[test]
+fn no_augment_trains_on_the_evaluation_preprocessing() -> anyhow::Result<()> {
+    use pearl_data::ImageMode;
+    let (tmp, data) = fresh_dataset()?;
+    for augment in [false, true] {
+        let out = tmp.path().join(format!("aug_{augment}"));
+        std::fs::create_dir_all(&out)?;
+        let mut a = args(&data, &out, 2);
+        a.augment = augment;
+        let d = setup(&a, &out)?;
+        let batch = d
+            .train_loader(&a, 2, 0)?
+            .next()
+            .ok_or_else(|| anyhow::anyhow!("no batch"))??;
+        let eval = d.builder(ImageMode::Eval)?;
+        let per = batch.buffers.images.len() / batch.batch_size;
+        for i in 0..batch.batch_size {
+            let s = eval.build(batch.frames[i] as usize, &mut Rng::new(0))?;
+            let same = s.buffers.images[..] == batch.buffers.images[i * per..(i + 1) * per];
+            assert_eq!(same, !augment, "sample {i}, augment {augment}");
+        }
+    }
+    Ok(())
+}

@@ -33,6 +33,10 @@ pub struct CommonArgs {
     /// LR warm-up steps (default: the config's, 200).
     #[arg(long)]
     pub warmup: Option<u64>,
+    /// Train on the evaluation preprocessing (the server's 90 %-area centre crop) instead of
+    /// OFT's augmentation (random crop, colour jitter; the teacher stretch): a control.
+    #[arg(long)]
+    pub no_augment: bool,
     /// JSON file with a whole `UwmConfig` replacing the preset's world-model section
     /// (`train-vae`, `train-wm`: e.g. other sizes; `train-wm` still takes the codec from the VAE
     /// run, `train` the whole section from the world-model run).
@@ -115,6 +119,7 @@ impl CommonArgs {
         a.batch_size = self.batch_size;
         a.lr = self.lr;
         a.warmup = self.warmup;
+        a.augment = !self.no_augment;
         Ok(a)
     }
 }

@@ -179,7 +179,11 @@ impl DataSetup {
             start_step,
         };
         Loader::new(
-            self.builder(ImageMode::Train(AugmentConfig::default()))?,
+            self.builder(if args.augment {
+                ImageMode::Train(AugmentConfig::default())
+            } else {
+                ImageMode::Eval
+            })?,
             self.train_rows.clone(),
             cfg,
         )
