@@ -15,6 +15,11 @@
 //! * `history_swap`: the same with the proprio history swapped and the images kept.
 //! * `corr`: Pearson correlation of the policy's and the expert's chunk means over episodes
 //!   (mean over the action dimensions that vary), and `mae` their mean absolute difference.
+//! * `plan_image_swap` / `plan_history_swap` (and `vis_...` for the visual tokens): where the
+//!   action loses what the images carry. The RMS change of the backbone's meta-query outputs,
+//!   the plan tokens `z~_0` and the visual tokens `z_vis` (Sec. 3.2), under the same swaps,
+//!   over their RMS: if the images move the plan tokens but not the action, the action head
+//!   drops them; if they do not move the tokens, the backbone does.
 //!
 //! Everything is in the dataset's action units; "chunk mean" averages the first
 //! `min(H, frames left)` actions.
@@ -22,6 +27,7 @@
 use std::collections::BTreeMap;
 
 use anyhow::Context;
+use candle_core::Tensor;
 use pearl_data::{LeRobotDataset as Dataset, SampleSpec};
 use pearl_runtime::Policy;
 use pearl_serve::{ImageU8, PolicyInput};
@@ -62,6 +68,35 @@ pub struct TaskProbe {
     pub mae: f64,
     pub image_swap: f64,
     pub history_swap: f64,
+    pub plan_image_swap: f64,
+    pub plan_history_swap: f64,
+    pub vis_image_swap: f64,
+    pub vis_history_swap: f64,
+    /// Scales of the LLM's input tokens on these frames.
+    pub input_tokens: pearl_model::policy::InputTokenScales,
+}
+
+/// The backbone's meta-query outputs `(z_vis, z~_0)` of a batch, evaluation mode.
+fn tokens(policy: &Policy, batch: &[PolicyInput]) -> anyhow::Result<(Tensor, Tensor)> {
+    let input = policy.preprocessor().process(batch)?;
+    Ok(policy.model().encode(&input, false)?)
+}
+
+/// `RMS(b - a) / RMS(a)`.
+fn relative_change(a: &Tensor, b: &Tensor) -> anyhow::Result<f64> {
+    let rms = |t: &Tensor| -> anyhow::Result<f64> {
+        Ok(t.sqr()?
+            .mean_all()?
+            .to_dtype(candle_core::DType::F64)?
+            .to_scalar::<f64>()?
+            .sqrt())
+    };
+    let base = rms(a)?;
+    Ok(if base > 1e-12 {
+        rms(&(b - a)?)? / base
+    } else {
+        f64::NAN
+    })
 }
 
 /// One probed frame: the policy's input, the expert's chunk mean, its task.
@@ -210,6 +245,12 @@ pub fn probe(
                     f64::NAN
                 })
             };
+            let (vis, plan) = tokens(policy, &inputs)?;
+            let scales = policy
+                .model()
+                .input_token_scales(&policy.preprocessor().process(&inputs)?)?;
+            let (vis_i, plan_i) = tokens(policy, &swapped(true))?;
+            let (vis_h, plan_h) = tokens(policy, &swapped(false))?;
             let expert: Vec<Vec<f64>> = probed.iter().map(|p| p.expert.clone()).collect();
             let d = expert[0].len();
             let expert_std: Vec<f64> = (0..d).map(|k| std(&expert, k)).collect();
@@ -237,6 +278,11 @@ pub fn probe(
                 mae: expert.iter().zip(&pol).map(|(e, p)| l1(e, p)).sum::<f64>() / n as f64,
                 image_swap: swap_effect(true)?,
                 history_swap: swap_effect(false)?,
+                plan_image_swap: relative_change(&plan, &plan_i)?,
+                plan_history_swap: relative_change(&plan, &plan_h)?,
+                vis_image_swap: relative_change(&vis, &vis_i)?,
+                vis_history_swap: relative_change(&vis, &vis_h)?,
+                input_tokens: scales,
             });
         }
     }
@@ -251,11 +297,11 @@ pub fn probe(
 /// The report as a Markdown table.
 pub fn markdown(rows: &[TaskProbe]) -> String {
     let mut s = String::from(
-        "| task | point | episodes | spread ratio | image swap | history swap | corr | MAE |\n|---|---|---|---|---|---|---|---|\n",
+        "| task | point | episodes | spread ratio | image swap | history swap | corr | MAE | plan tokens: image / history swap | visual tokens: image / history swap | input RMS: vision (varying / shared) / proprio / meta-query |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
     );
     for r in rows {
         s += &format!(
-            "| {} | {:?} | {} | {:.3} | {:.3} | {:.3} | {} | {:.3} |\n",
+            "| {} | {:?} | {} | {:.3} | {:.3} | {:.3} | {} | {:.3} | {:.4} / {:.4} | {:.4} / {:.4} | {:.2} ({:.3} / {:.2}) / {:.2} / {:.3} |\n",
             r.task,
             r.point,
             r.episodes,
@@ -263,7 +309,16 @@ pub fn markdown(rows: &[TaskProbe]) -> String {
             r.image_swap,
             r.history_swap,
             r.corr.map_or("-".into(), |c| format!("{c:.2}")),
-            r.mae
+            r.mae,
+            r.plan_image_swap,
+            r.plan_history_swap,
+            r.vis_image_swap,
+            r.vis_history_swap,
+            r.input_tokens.vision,
+            r.input_tokens.vision_varying,
+            r.input_tokens.vision_shared,
+            r.input_tokens.proprio,
+            r.input_tokens.meta_query
         );
     }
     s

@@ -896,9 +896,29 @@ fn probe_reports_per_task_spreads_from_the_recorded_frames() -> anyhow::Result<(
     assert_eq!(rows.len(), 4);
     for r in &rows {
         assert_eq!(r.episodes, 2);
-        for x in [r.spread_ratio, r.image_swap, r.history_swap, r.mae] {
+        let t = &r.input_tokens;
+        for x in [
+            r.spread_ratio,
+            r.image_swap,
+            r.history_swap,
+            r.mae,
+            r.plan_image_swap,
+            r.plan_history_swap,
+            r.vis_image_swap,
+            r.vis_history_swap,
+            t.vision,
+            t.vision_varying,
+            t.vision_shared,
+            t.proprio,
+            t.meta_query,
+        ] {
             assert!(x.is_finite() && x >= 0.0, "{r:?}");
         }
+        // The vision tokens split into a part that varies over the batch and a shared one, each
+        // at most the whole (RMS of a mean and of a centred part).
+        assert!(t.vision_varying <= t.vision + 1e-9 && t.vision_shared <= t.vision + 1e-9);
+        // The fixture's images differ between episodes, so the visual tokens move with them.
+        assert!(r.vis_image_swap > 0.0, "{r:?}");
     }
     // Reach = episodes 0 and 2 (rows 0.. and 20..); frame 0 / frame 5, chunks of up to 8.
     let (_, actions) = ds.numeric("action")?;
