@@ -99,7 +99,7 @@ fn relative_change(a: &Tensor, b: &Tensor) -> anyhow::Result<f64> {
     })
 }
 
-/// One probed frame: the policy's input, the expert's chunk mean, its task.
+/// One probed frame: the policy's input and the expert's chunk mean there.
 struct Probed {
     input: PolicyInput,
     expert: Vec<f64>,
