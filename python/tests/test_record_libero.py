@@ -151,9 +151,12 @@ def test_grasp_plan_turns_the_hand_when_moving_is_not_enough():
     assert hand_clearance(np.zeros(2), sides, yaw) < 0
     turn, offset = plan_grasp(can, sides, yaw)
     assert turn is not None and hand_clearance(offset, sides, turn) >= HAND_MARGIN
-    long_box = _box(0.045, 0.015)  # 9 cm along x: a turn would close the fingers on 9 cm
+    # A 9 cm box along x: a quarter turn would close the fingers on 9 cm, so whatever yaw the
+    # plan keeps or picks, the box is at most MAX_GRIP_WIDTH wide along the opening axis.
+    long_box = _box(0.045, 0.015)
     turn, _ = plan_grasp(long_box, sides, yaw)
-    assert turn is None or 2 * 0.045 * abs(np.cos(turn)) + 2 * 0.015 * abs(np.sin(turn)) <= MAX_GRIP_WIDTH + 1e-9
+    kept = yaw if turn is None else turn
+    assert 2 * 0.045 * abs(np.cos(kept)) + 2 * 0.015 * abs(np.sin(kept)) <= MAX_GRIP_WIDTH + 1e-9
 
 
 @pytest.mark.parametrize("kw, msg", [

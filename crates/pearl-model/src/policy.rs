@@ -64,16 +64,6 @@ pub struct PearlPolicy {
     world_model: SharedWorldModel,
 }
 
-/// [`PearlPolicy::input_token_scales`]: RMS of the LLM's input tokens by kind.
-#[derive(Clone, Copy, Debug, PartialEq, serde::Serialize)]
-pub struct InputTokenScales {
-    pub vision: f64,
-    pub vision_varying: f64,
-    pub vision_shared: f64,
-    pub proprio: f64,
-    pub meta_query: f64,
-}
-
 /// Build the frozen world model of a config at `vb` (its UWM root).
 pub fn build_world_model(cfg: &PearlConfig, vb: VarBuilder) -> anyhow::Result<SharedWorldModel> {
     Ok(match &cfg.world_model.codec {
@@ -156,28 +146,14 @@ impl PearlPolicy {
         &self.action_head
     }
 
-    /// Scales of the tokens the backbone's LLM reads, before its first layer (diagnostics):
-    /// RMS of the vision, proprio and meta-query tokens, and of the vision tokens' part that
-    /// varies over the batch (`v - mean_b v`, the part that can tell one observation from
-    /// another) and of their mean over batch and patches (a direction shared by every token).
-    pub fn input_token_scales(&self, input: &PolicyInput) -> Result<InputTokenScales> {
-        let rms = |t: &Tensor| -> Result<f64> {
-            Ok(t.sqr()?
-                .mean_all()?
-                .to_dtype(DType::F64)?
-                .to_scalar::<f64>()?
-                .sqrt())
-        };
-        let b = input.images.dim(0)?;
-        let v = self.backbone.vision_tokens(&input.images, false)?;
-        let shared = v.mean_keepdim(0)?.mean_keepdim(1)?;
-        Ok(InputTokenScales {
-            vision: rms(&v)?,
-            vision_varying: rms(&v.broadcast_sub(&v.mean_keepdim(0)?)?)?,
-            vision_shared: rms(&shared)?,
-            proprio: rms(&self.proprio.forward_t(&input.proprio, false)?)?,
-            meta_query: rms(&self.meta_queries.expand(b)?)?,
-        })
+    pub fn backbone(&self) -> &PrismaticBackbone {
+        &self.backbone
+    }
+    pub fn proprio_encoder(&self) -> &ProprioEncoder {
+        &self.proprio
+    }
+    pub fn meta_queries(&self) -> &MetaQueries {
+        &self.meta_queries
     }
 
     /// Backbone pass (Sec. 3.2): `[BOS][vision][proprio][text][meta_query]` under the prefix-LM

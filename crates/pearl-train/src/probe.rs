@@ -29,6 +29,7 @@ use std::collections::BTreeMap;
 use anyhow::Context;
 use candle_core::Tensor;
 use pearl_data::{LeRobotDataset as Dataset, SampleSpec};
+use pearl_rl::mdp::rms;
 use pearl_runtime::Policy;
 use pearl_serve::{ImageU8, PolicyInput};
 use serde::Serialize;
@@ -73,7 +74,7 @@ pub struct TaskProbe {
     pub vis_image_swap: f64,
     pub vis_history_swap: f64,
     /// Scales of the LLM's input tokens on these frames.
-    pub input_tokens: pearl_model::policy::InputTokenScales,
+    pub input_tokens: InputTokenScales,
 }
 
 /// The backbone's meta-query outputs `(z_vis, z~_0)` of a batch, evaluation mode.
@@ -82,15 +83,35 @@ fn tokens(policy: &Policy, batch: &[PolicyInput]) -> anyhow::Result<(Tensor, Ten
     Ok(policy.model().encode(&input, false)?)
 }
 
+/// RMS of the tokens the backbone's LLM reads, before its first layer, by kind. The vision
+/// tokens also split into the part that varies over the batch (`v - mean_b v`: what tells one
+/// observation from another) and their mean over batch and patches (a direction every vision
+/// token shares): a kind, or a part, much smaller than the others weighs little once the
+/// LLM's RMSNorm has scaled each token.
+#[derive(Clone, Copy, Debug, PartialEq, Serialize)]
+pub struct InputTokenScales {
+    pub vision: f64,
+    pub vision_varying: f64,
+    pub vision_shared: f64,
+    pub proprio: f64,
+    pub meta_query: f64,
+}
+
+fn input_token_scales(policy: &Policy, batch: &[PolicyInput]) -> anyhow::Result<InputTokenScales> {
+    let input = policy.preprocessor().process(batch)?;
+    let m = policy.model();
+    let v = m.backbone().vision_tokens(&input.images, false)?;
+    Ok(InputTokenScales {
+        vision: rms(&v)?,
+        vision_varying: rms(&v.broadcast_sub(&v.mean_keepdim(0)?)?)?,
+        vision_shared: rms(&v.mean_keepdim(0)?.mean_keepdim(1)?)?,
+        proprio: rms(&m.proprio_encoder().forward_t(&input.proprio, false)?)?,
+        meta_query: rms(&m.meta_queries().expand(batch.len())?)?,
+    })
+}
+
 /// `RMS(b - a) / RMS(a)`.
 fn relative_change(a: &Tensor, b: &Tensor) -> anyhow::Result<f64> {
-    let rms = |t: &Tensor| -> anyhow::Result<f64> {
-        Ok(t.sqr()?
-            .mean_all()?
-            .to_dtype(candle_core::DType::F64)?
-            .to_scalar::<f64>()?
-            .sqrt())
-    };
     let base = rms(a)?;
     Ok(if base > 1e-12 {
         rms(&(b - a)?)? / base
@@ -246,9 +267,7 @@ pub fn probe(
                 })
             };
             let (vis, plan) = tokens(policy, &inputs)?;
-            let scales = policy
-                .model()
-                .input_token_scales(&policy.preprocessor().process(&inputs)?)?;
+            let scales = input_token_scales(policy, &inputs)?;
             let (vis_i, plan_i) = tokens(policy, &swapped(true))?;
             let (vis_h, plan_h) = tokens(policy, &swapped(false))?;
             let expert: Vec<Vec<f64>> = probed.iter().map(|p| p.expert.clone()).collect();

@@ -795,6 +795,18 @@ fn act_on_grey_frames(
     Ok((policy, chunk))
 }
 
+/// `pearl train` with options `o` on `data` fails, and its error names `needle` (bad input is
+/// refused with the reason, not a panic).
+fn assert_sft_refused(
+    data: &Path,
+    out: &Path,
+    o: &pearl_train::stages::sft::SftOptions,
+    needle: &str,
+) {
+    let err = pearl_train::stages::sft::train(&args(data, out, 1), o).unwrap_err();
+    assert!(format!("{err:#}").contains(needle), "{err:#}");
+}
+
 /// `pearl train --vision-patch 4`: both towers build a 16 x 16 token grid, the checkpoint's
 /// config carries it to the runtime, and a patch that does not divide the image is refused.
 #[test]
@@ -815,15 +827,11 @@ fn vision_patch_4_trains_a_16x16_grid_and_serves_it() -> anyhow::Result<()> {
     let b = &policy.config().backbone;
     assert_eq!((b.featurizer.grid(), b.fused_featurizer.grid()), (16, 16));
     assert!(!chunk.is_empty() && chunk.iter().flatten().all(|x| x.is_finite()));
-    let err = train(
-        &args(&data, &tmp.path().join("p5"), 1),
-        &SftOptions {
-            vision_patch: Some(5),
-            ..o
-        },
-    )
-    .unwrap_err();
-    assert!(format!("{err:#}").contains("--vision-patch 5"), "{err:#}");
+    let p5 = SftOptions {
+        vision_patch: Some(5),
+        ..o
+    };
+    assert_sft_refused(&data, &tmp.path().join("p5"), &p5, "--vision-patch 5");
     Ok(())
 }
 
@@ -853,25 +861,16 @@ fn horizon_20_and_history_1_train_and_serve() -> anyhow::Result<()> {
     assert!(chunk
         .iter()
         .all(|r| r.len() == 4 && r.iter().all(|x| x.is_finite())));
-    // H = 0 is refused with the reason, not a panic.
-    let err = train(
-        &args(&data, &tmp.path().join("h0"), 1),
-        &SftOptions {
-            horizon: Some(0),
-            ..o.clone()
-        },
-    )
-    .unwrap_err();
-    assert!(format!("{err:#}").contains("--horizon"), "{err:#}");
-    let err = train(
-        &args(&data, &tmp.path().join("p0"), 1),
-        &SftOptions {
-            proprio_history: Some(0),
-            ..o
-        },
-    )
-    .unwrap_err();
-    assert!(format!("{err:#}").contains("--proprio-history"), "{err:#}");
+    let h0 = SftOptions {
+        horizon: Some(0),
+        ..o.clone()
+    };
+    assert_sft_refused(&data, &tmp.path().join("h0"), &h0, "--horizon");
+    let p0 = SftOptions {
+        proprio_history: Some(0),
+        ..o
+    };
+    assert_sft_refused(&data, &tmp.path().join("p0"), &p0, "--proprio-history");
     Ok(())
 }
 
