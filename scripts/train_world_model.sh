@@ -5,6 +5,7 @@
 # video-only DiT over it; then `pearl wm-eval` on the policy tasks' held-out episodes.
 # This is the command that made assets/small-world-model (copy OUT/wm/checkpoint/{config.json,
 # world_model.safetensors} there). ~1.5 h on a 2-core machine; STEPS_SCALE scales the steps.
+# --augment: the asset was trained on OFT's augmentation, the small preset's default then.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PEARL=${PEARL:-target/release/pearl}
@@ -29,7 +30,7 @@ print(','.join(sorted(set(metaworld.MT50(seed=0).train_classes) - policy)))")
     --action-noise 0.1 --max-attempts-factor 3 --out "$WM_DATA"
 fi
 "$PEARL" train-vae --preset small --dataset "$DATA" --dataset "$WM_DATA" --steps $((${VAE_STEPS:-700} * S)) \
-  --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --out "$OUT/vae"
+  --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --augment --out "$OUT/vae"
 "$PEARL" train-wm --preset small --dataset "$DATA" --dataset "$WM_DATA" --steps $((${WM_STEPS:-4000} * S)) \
-  --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --out "$OUT/wm" --vae "$OUT/vae"
+  --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --augment --out "$OUT/wm" --vae "$OUT/vae"
 "$PEARL" wm-eval --world-model "$OUT/wm" --dataset "$DATA" --out "$OUT/wm_eval"

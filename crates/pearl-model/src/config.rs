@@ -31,6 +31,18 @@ pub struct TrainingConfig {
     /// freezing a random one is a different design, so it trains it (a documented deviation).
     #[serde(default)]
     pub train_backbone: bool,
+    /// OFT's image augmentation on the training frames (random crop, colour jitter; the world
+    /// model's teacher stretch); `false`: the evaluation preprocessing, the server's 90 %-area
+    /// centre crop. OpenVLA-OFT augments a *pretrained* backbone (the paper's preset keeps it);
+    /// on the small preset's backbone, trained from scratch, it makes the policy discard the
+    /// scene (docs/results.md, "What the policy reads"), so that preset trains without it.
+    /// Configs written before the field existed were augmented.
+    #[serde(default = "oft_augmentation")]
+    pub augment: bool,
+}
+
+fn oft_augmentation() -> bool {
+    true
 }
 
 impl TrainingConfig {
@@ -48,6 +60,7 @@ impl TrainingConfig {
             dct_freq_split: 0.125,
             lambda_align: 1.0,
             train_backbone: false,
+            augment: true,
         }
     }
 }
@@ -145,6 +158,7 @@ impl PearlConfig {
             },
             training: TrainingConfig {
                 train_backbone: true,
+                augment: false,
                 ..TrainingConfig::paper()
             },
         }
@@ -238,6 +252,23 @@ mod tests {
             assert_eq!(PearlConfig::from_json(&c.to_json()?)?, c);
         }
         assert!(PearlConfig::preset("tiny").is_err());
+        Ok(())
+    }
+
+    /// The paper's preset keeps OFT's augmentation, the small preset trains on the evaluation
+    /// crop, and a config written before `training.augment` existed reads back as augmented.
+    #[test]
+    fn augmentation_defaults_per_preset_and_for_old_configs() -> anyhow::Result<()> {
+        assert!(PearlConfig::openvla_7b().training.augment);
+        let small = PearlConfig::small();
+        assert!(!small.training.augment);
+        let mut v: serde_json::Value = serde_json::from_str(&small.to_json()?)?;
+        v["training"]
+            .as_object_mut()
+            .ok_or_else(|| anyhow::anyhow!("no training section"))?
+            .remove("augment");
+        let old = PearlConfig::from_json(&v.to_string())?;
+        assert!(old.training.augment);
         Ok(())
     }
 }

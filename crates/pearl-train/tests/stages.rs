@@ -172,6 +172,13 @@ fn sft_resume_is_exact_and_only_trainable_weights_move() -> anyhow::Result<()> {
         "resume must be exact"
     );
 
+    // Resuming with the other image preprocessing is refused, not silently switched.
+    let mut a = args(&data, &tmp.path().join("flipped"), 4);
+    a.resume = Some(half.clone());
+    a.augment = Some(true);
+    let err = run_sft(&a).unwrap_err();
+    assert!(format!("{err:#}").contains("pass --no-augment"), "{err:#}");
+
     // Trainable weights moved between step 2 and 4.
     assert!(max_diff(&first, &weights(&full)?)? > 0.0);
     let m = pearl_train::metrics::read_metrics(&resumed.join("metrics.jsonl"))?;
@@ -946,18 +953,21 @@ fn probe_reports_per_task_spreads_from_the_recorded_frames() -> anyhow::Result<(
     Ok(())
 }
 
-/// `--no-augment`: every training sample holds exactly the evaluation preprocessing of its frame
-/// (the server's centre crop); with OFT's augmentation none does.
+/// `training.augment`: without augmentation (the small preset's default, or `--no-augment`)
+/// every training sample holds exactly the evaluation preprocessing of its frame (the server's
+/// centre crop); with OFT's augmentation (`--augment`) none does. The resolved choice is the
+/// run config's.
 #[test]
 fn no_augment_trains_on_the_evaluation_preprocessing() -> anyhow::Result<()> {
     use pearl_data::ImageMode;
     let (tmp, data) = fresh_dataset()?;
-    for augment in [false, true] {
-        let out = tmp.path().join(format!("aug_{augment}"));
+    for (flag, augment) in [(None, false), (Some(false), false), (Some(true), true)] {
+        let out = tmp.path().join(format!("aug_{flag:?}"));
         std::fs::create_dir_all(&out)?;
         let mut a = args(&data, &out, 2);
-        a.augment = augment;
+        a.augment = flag;
         let d = setup(&a, &out)?;
+        assert_eq!(d.cfg.training.augment, augment, "flag {flag:?}");
         let batch = d
             .train_loader(&a, 2, 0)?
             .next()
@@ -967,7 +977,7 @@ fn no_augment_trains_on_the_evaluation_preprocessing() -> anyhow::Result<()> {
         for i in 0..batch.batch_size {
             let s = eval.build(batch.frames[i] as usize, &mut Rng::new(0))?;
             let same = s.buffers.images[..] == batch.buffers.images[i * per..(i + 1) * per];
-            assert_eq!(same, !augment, "sample {i}, augment {augment}");
+            assert_eq!(same, !augment, "sample {i}, flag {flag:?}");
         }
     }
     Ok(())

@@ -33,8 +33,12 @@ pub struct CommonArgs {
     /// LR warm-up steps (default: the config's, 200).
     #[arg(long)]
     pub warmup: Option<u64>,
-    /// Train on the evaluation preprocessing (the server's 90 %-area centre crop) instead of
-    /// OFT's augmentation (random crop, colour jitter; the teacher stretch): a control.
+    /// Train on OFT's augmentation (random crop, colour jitter; the teacher stretch) whatever
+    /// the preset's `training.augment` says (default: openvla-7b yes, small no).
+    #[arg(long, conflicts_with = "no_augment")]
+    pub augment: bool,
+    /// Train on the evaluation preprocessing (the server's 90 %-area centre crop) whatever the
+    /// preset's `training.augment` says.
     #[arg(long)]
     pub no_augment: bool,
     /// JSON file with a whole `UwmConfig` replacing the preset's world-model section
@@ -119,7 +123,11 @@ impl CommonArgs {
         a.batch_size = self.batch_size;
         a.lr = self.lr;
         a.warmup = self.warmup;
-        a.augment = !self.no_augment;
+        a.augment = match (self.augment, self.no_augment) {
+            (true, _) => Some(true),
+            (_, true) => Some(false),
+            _ => None,
+        };
         Ok(a)
     }
 }

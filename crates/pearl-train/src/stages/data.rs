@@ -85,6 +85,9 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
         t
     };
     let mut cfg = base.with_dims(action_norm.dim(), proprio_norm.dim());
+    if let Some(a) = args.augment {
+        cfg.training.augment = a;
+    }
     if cfg.preset == "small" {
         cfg = cfg.with_vocab(tokenizer.vocab_size());
     }
@@ -179,7 +182,7 @@ impl DataSetup {
             start_step,
         };
         Loader::new(
-            self.builder(if args.augment {
+            self.builder(if self.cfg.training.augment {
                 ImageMode::Train(AugmentConfig::default())
             } else {
                 ImageMode::Eval

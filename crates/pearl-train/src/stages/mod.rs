@@ -40,10 +40,10 @@ pub struct StageArgs {
     pub lr: Option<f64>,
     /// Warm-up steps override.
     pub warmup: Option<u64>,
-    /// Training images get OFT's augmentation (random crop, colour jitter) and the teacher
-    /// stretch; `false`: the evaluation preprocessing (the 90 %-area centre crop the server
-    /// applies), so training and serving see identical pixels (a control).
-    pub augment: bool,
+    /// Override of the preset's `training.augment` (OFT's augmentation, or the evaluation
+    /// preprocessing so that training and serving see identical pixels); `None`: the preset's.
+    /// The resolved value is written into the run's config.
+    pub augment: Option<bool>,
     pub device: candle_core::Device,
 }
 
@@ -121,7 +121,7 @@ impl StageArgs {
             workers: 2,
             lr: None,
             warmup: None,
-            augment: true,
+            augment: None,
             device: candle_core::Device::Cpu,
         }
     }

@@ -362,6 +362,32 @@ fn resume<B>(stage: &dyn Stage<B>, opt: &mut AdamW, run_dir: &Path) -> anyhow::R
     Ok(st.step)
 }
 
+/// A resumed run keeps the image preprocessing it started with: a flag (or the preset's default)
+/// that would change `training.augment` under it is refused. Checkpoints written before the field
+/// existed do not record it and are not checked.
+fn check_resumed_augmentation(run_dir: &Path, augment: bool) -> anyhow::Result<()> {
+    let p = resume_dir(run_dir)?.join(pearl_model::checkpoint::CONFIG_FILE);
+    let Ok(text) = std::fs::read_to_string(&p) else {
+        return Ok(());
+    };
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("cannot parse {}", p.display()))?;
+    match v["training"]["augment"].as_bool() {
+        Some(was) if was != augment => {
+            let (then, flag) = if was {
+                ("with OFT's augmentation", "--augment")
+            } else {
+                ("on the evaluation preprocessing", "--no-augment")
+            };
+            anyhow::bail!(
+                "cannot resume {}: it trained {then}; pass {flag} to continue it",
+                run_dir.display()
+            )
+        }
+        _ => Ok(()),
+    }
+}
+
 /// Train `stage` for `args.steps` optimizer steps on the loader of `setup` (continuing a
 /// checkpoint with `--resume`).
 pub fn run(
@@ -375,6 +401,9 @@ pub fn run(
         .iter()
         .map(|b| b.to_tensors(&args.device))
         .collect::<candle_core::Result<_>>()?;
+    if let Some(r) = &args.resume {
+        check_resumed_augmentation(r, setup.cfg.training.augment)?;
+    }
     let batch_size = o.batch_size;
     run_batches(stage, args, o, &val, |start| {
         let dev = args.device.clone();
