@@ -45,7 +45,7 @@ for K in 4 0; do
   if [ ! -f "$RUN/checkpoint/model.safetensors" ] || [ ! -f "$RUN/done" ]; then
     RESUME=()
     [ -f "$RUN/checkpoint/model.safetensors" ] && RESUME=(--resume "$RUN")
-    "$PEARL" train --preset small --dataset "$DATA" --steps $((${SFT_STEPS:-1000} * S)) --batch-size 8 --lr 5e-4 \
+    "$PEARL" train --preset small --dataset "$DATA" --steps $((${SFT_STEPS:-4000} * S)) --batch-size 8 --lr 5e-4 \
       --warmup 50 --mse-warmup 100 --val-every 100 --ckpt-every 100 --k "$K" --seed 0 --out "$RUN" \
       --world-model "$WM" "${RESUME[@]}"
     touch "$RUN/done"

@@ -83,7 +83,11 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         Some(c) => c.display().to_string(),
         None => format!("{} random init", a.serve.policy.preset),
     };
-    let title = format!("PearlVLA ({policy}) on {}", a.sim);
+    let bench = match e.sim {
+        pearl_train::eval::Simulator::Libero => e.suite.as_str(),
+        pearl_train::eval::Simulator::MetaWorld => "Meta-World",
+    };
+    let title = format!("PearlVLA ({policy}) on {bench}");
     let report = pearl_train::eval::run(runner, &e, &title)?;
     println!("| task | successes | trials | success | 95% interval |\n|---|---|---|---|---|");
     for t in &report.tasks {
