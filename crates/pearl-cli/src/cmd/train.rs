@@ -98,6 +98,10 @@ pub struct TrainArgs {
     /// `shuffled` (another sample's) and `zeros`; the checkpoint keeps it for evaluation.
     #[arg(long)]
     pub future_control: Option<String>,
+    /// RefineNet's output projection at initialisation: `zeros` (the default: delta_k = 0 at
+    /// step 0) or `default` (PyTorch's init; an ablation).
+    #[arg(long, value_parser = ["zeros", "default"])]
+    pub refine_out_init: Option<String>,
     /// Patch size of both vision towers (small preset 8: an 8 x 8 grid per 64 px view; 4 gives
     /// 16 x 16). Must divide the towers' image size.
     #[arg(long)]
@@ -193,6 +197,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
             .as_deref()
             .map(FutureControl::parse)
             .transpose()?,
+        zero_out_proj: x.refine_out_init.as_deref().map(|v| v == "zeros"),
         vision_patch: x.vision_patch,
         proprio_history: x.proprio_history,
     };

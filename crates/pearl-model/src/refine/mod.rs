@@ -55,6 +55,15 @@ pub struct RefineConfig {
     /// What the FutureEncoder reads: the imagined future (the method) or an ablation control.
     #[serde(default)]
     pub future_control: FutureControl,
+    /// RefineNet's output projection starts at exactly zero (`delta_k = 0` at step 0, as DiT's
+    /// final layer), beside the near-zero gates and modulation App. A names. `false` gives it
+    /// PyTorch's default init (an ablation: `--refine-out-init default`).
+    #[serde(default = "zero_out_proj_default")]
+    pub zero_out_proj: bool,
+}
+
+fn zero_out_proj_default() -> bool {
+    true
 }
 
 /// RefineNet's cross-attention memory.
@@ -107,6 +116,7 @@ impl RefineConfig {
             detach_world_model: false,
             memory: RefineMemory::Future,
             future_control: FutureControl::Imagined,
+            zero_out_proj: true,
         }
     }
 

@@ -38,7 +38,11 @@ impl RefineNet {
         Ok(Self {
             layers,
             norm: LayerNorm::new(cfg.dim, 1e-6, vb.pp("norm"))?,
-            out: Linear::zeros(cfg.dim, cfg.dim, true, vb.pp("out_proj"))?,
+            out: if cfg.zero_out_proj {
+                Linear::zeros(cfg.dim, cfg.dim, true, vb.pp("out_proj"))?
+            } else {
+                Linear::new(cfg.dim, cfg.dim, true, vb.pp("out_proj"))?
+            },
             dim: cfg.dim,
             memory: cfg.memory,
         })

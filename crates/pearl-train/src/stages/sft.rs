@@ -42,6 +42,8 @@ pub struct SftOptions {
     pub memory: Option<RefineMemory>,
     /// The future the FutureEncoder reads (ablation: shuffled or zeros).
     pub future_control: Option<FutureControl>,
+    /// RefineNet's output projection starts at zero (default) or at PyTorch's default init.
+    pub zero_out_proj: Option<bool>,
     /// Patch size of both vision towers (their token grid follows it).
     pub vision_patch: Option<usize>,
     /// Proprio states per query P (the data's history window and the encoder's input follow it).
@@ -60,6 +62,7 @@ impl Default for SftOptions {
             horizon: None,
             memory: None,
             future_control: None,
+            zero_out_proj: None,
             vision_patch: None,
             proprio_history: None,
         }
@@ -97,6 +100,9 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
     }
     if let Some(c) = o.future_control {
         cfg.refine.future_control = c;
+    }
+    if let Some(z) = o.zero_out_proj {
+        cfg.refine.zero_out_proj = z;
     }
     if let Some(p) = o.vision_patch {
         set_vision_patch(&mut cfg, p)?;
