@@ -44,7 +44,9 @@ fn default_init_out_proj_writes_a_nonzero_residual_at_step_0() -> anyhow::Result
 #[test]
 fn configs_without_the_field_keep_the_zero_init() -> anyhow::Result<()> {
     let mut v = serde_json::to_value(PearlConfig::small().refine)?;
-    v.as_object_mut().unwrap().remove("zero_out_proj");
+    v.as_object_mut()
+        .ok_or_else(|| anyhow::anyhow!("RefineConfig is not a JSON object"))?
+        .remove("zero_out_proj");
     let cfg: pearl_model::refine::RefineConfig = serde_json::from_value(v)?;
     assert!(cfg.zero_out_proj);
     Ok(())

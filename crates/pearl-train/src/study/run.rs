@@ -304,9 +304,9 @@ pub fn pending_steps(out: &Path, study: &StudyConfig, arm: &Arm) -> Vec<Step> {
         return steps;
     }
     if arm.from.is_none() && !trained(study, &paths) {
-        // Measured here (quickstart recipe, 1 thread, another arm on the other core):
-        // 14 min per 1000 steps at K = 0, 47 at K = 4.
-        let per_1000 = 14.0 + 8.25 * arm.k as f64;
+        // Measured here (1 thread, another arm on the other core, fused kernels, the
+        // no-augmentation study): 10 min per 1000 steps at K = 0, 27-29 at K = 4.
+        let per_1000 = 10.0 + 4.5 * arm.k as f64;
         let left = study
             .recipe
             .steps
