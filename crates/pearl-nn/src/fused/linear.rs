@@ -80,6 +80,15 @@ pub(crate) unsafe fn gemm_into<T: Real>(
     par: gemm::Parallelism,
 ) {
     assert!(a.len() >= m * k && b.len() >= k * n && k > 0);
+    // A product split over threads stays with the `gemm` crate, the direct path is serial.
+    // SAFETY: as this function's contract, with the extents just asserted.
+    if matches!(par, gemm::Parallelism::None)
+        && unsafe {
+            super::small_gemm::try_gemm(dst, (m, n, k), (a, at), (b, bt), accumulate, scale)
+        }
+    {
+        return;
+    }
     let (a_cs, a_rs) = if at { (m as isize, 1) } else { (1, k as isize) };
     let (b_cs, b_rs) = if bt { (k as isize, 1) } else { (1, n as isize) };
     // SAFETY: the assert keeps every operand index inside its slice under these strides; the

@@ -25,6 +25,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod modulate;
 pub mod rms_norm;
+mod small_gemm;
 pub mod softmax;
 
 pub use attention::{attention, attention_composite};
@@ -83,7 +84,7 @@ impl_real!(f32, fastmath::erf_f32, fastmath::exp_f32);
 impl_real!(f64, candle_core::cpu::erf::erf_f64, f64::exp);
 
 /// The fused ops, by the names `PEARL_FUSED` takes.
-pub const OPS: [&str; 8] = [
+pub const OPS: [&str; 9] = [
     "attention",
     "gelu",
     "layer_norm",
@@ -92,13 +93,14 @@ pub const OPS: [&str; 8] = [
     "modulate",
     "gated",
     "linear",
+    "small_gemm",
 ];
 
 /// The ops fused when `PEARL_FUSED` is unset: all of them. Against the composite expressions
 /// (`PEARL_FUSED=0`) they make the SFT step 0.80x (batch 8) / 0.68x (batch 32) and the queries
 /// 0.74x-0.92x, except the K = 4 batch-1 query (1.07x, within noise) (docs/results.md,
 /// "Against PyTorch eager, before and after").
-pub const DEFAULT_OPS: [&str; 8] = OPS;
+pub const DEFAULT_OPS: [&str; 9] = OPS;
 
 /// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`
 /// every op; `0` / `off` / `none` none (every wrapper evaluates its composite expression, the

@@ -75,6 +75,10 @@ pub struct Arm {
     /// `imagined` (default), `shuffled` or `zeros`.
     #[serde(default)]
     pub future_control: Option<String>,
+    /// RefineNet's output projection at initialisation: `zeros` (default) or `default`
+    /// (PyTorch's init; `pearl train --refine-out-init`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub refine_out_init: Option<String>,
     /// Evaluate this other arm's checkpoint instead of training one (with `eval_k`).
     #[serde(default)]
     pub from: Option<String>,
@@ -112,9 +116,14 @@ impl Arm {
         self.future_control.as_deref().unwrap_or("imagined")
     }
 
-    /// Trained with the paper's RefineNet memory and the real imagined future.
+    fn out_init(&self) -> &str {
+        self.refine_out_init.as_deref().unwrap_or("zeros")
+    }
+
+    /// Trained with the paper's RefineNet memory, the real imagined future and the default
+    /// RefineNet initialisation.
     pub fn is_method(&self) -> bool {
-        self.memory() == "future" && self.control() == "imagined"
+        self.memory() == "future" && self.control() == "imagined" && self.out_init() == "zeros"
     }
 
     /// What the arm measures, seed left out: arms with the same variant pool across seeds.
@@ -131,6 +140,9 @@ impl Arm {
         }
         if self.memory() != "future" {
             v.push_str(", memory [s_k, z_vis]");
+        }
+        if self.out_init() != "zeros" {
+            v.push_str(&format!(", RefineNet out-proj {} init", self.out_init()));
         }
         if self.rl.is_some() {
             v.push_str(" + CRG-PRL");
@@ -272,6 +284,13 @@ impl StudyConfig {
                 pearl_model::refine::FutureControl::parse(c)
                     .with_context(|| format!("arm `{}`", a.name))?;
             }
+            if !matches!(a.out_init(), "zeros" | "default") {
+                anyhow::bail!(
+                    "arm `{}`: refine_out_init `{}`: use `zeros` or `default`",
+                    a.name,
+                    a.out_init()
+                );
+            }
             if let Some(rl) = &a.rl {
                 if a.from.is_none() {
                     anyhow::bail!(
@@ -306,10 +325,11 @@ impl StudyConfig {
                     && src.seed == a.seed
                     && src.horizon == a.horizon
                     && src.refine_memory == a.refine_memory
-                    && src.future_control == a.future_control;
+                    && src.future_control == a.future_control
+                    && src.out_init() == a.out_init();
                 if !same {
                     anyhow::bail!(
-                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control differ from that arm's",
+                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control / refine_out_init differ from that arm's",
                         a.name,
                         src.name
                     );
@@ -341,6 +361,7 @@ mod tests {
             {"name": "k4_s1", "k": 4, "seed": 1},
             {"name": "k4_zeros", "k": 4, "future_control": "zeros"},
             {"name": "k4_h20", "k": 4, "horizon": 20},
+            {"name": "k4_outdef", "k": 4, "refine_out_init": "default"},
             {"name": "k4_eval0", "k": 4, "from": "k4_s0", "eval_k": 0},
             {"name": "k4_rl", "k": 4, "from": "k4_s0", "rl": {"scorer": "learned:r", "steps": 10}}
         ]))?;
@@ -349,6 +370,8 @@ mod tests {
         assert_eq!(v("k4_zeros"), "K=4, zeros future");
         assert_eq!(v("k4_h20"), "K=4, H=20");
         assert_eq!(v("k4_eval0"), "K=4 (eval K=0)");
+        assert_eq!(v("k4_outdef"), "K=4, RefineNet out-proj default init");
+        assert!(!s.arm("k4_outdef").unwrap().is_method());
         let r = |n: &str| s.reference(s.arm(n).unwrap(), 8).map(|a| a.name.clone());
         assert_eq!(r("k4_s1").as_deref(), Some("k0_s1"));
         assert_eq!(r("k4_zeros").as_deref(), Some("k0_s0"));
@@ -388,5 +411,14 @@ mod tests {
             {"name": "a", "k": 4, "rl": {"scorer": "learned:r", "steps": 1}}
         ]))
         .contains("needs `from`"));
+        assert!(
+            err(serde_json::json!([{"name": "a", "k": 4, "refine_out_init": "ones"}]))
+                .contains("use `zeros` or `default`")
+        );
+        assert!(err(serde_json::json!([
+            {"name": "a", "k": 4, "refine_out_init": "default"},
+            {"name": "b", "k": 4, "from": "a"}
+        ]))
+        .contains("differ"));
     }
 }

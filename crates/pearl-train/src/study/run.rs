@@ -202,6 +202,7 @@ fn train_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     opt("--horizon", arm.horizon.map(|h| h.to_string()));
     opt("--refine-memory", arm.refine_memory.clone());
     opt("--future-control", arm.future_control.clone());
+    opt("--refine-out-init", arm.refine_out_init.clone());
     if checkpoint_step(&paths.sft) > 0 {
         opt("--resume", Some(paths.sft.display().to_string()));
     }
@@ -586,4 +587,33 @@ pub fn run_arms(exe: &Path, out: &Path, study: &StudyConfig) -> anyhow::Result<(
         anyhow::bail!("{} arm(s) failed:\n{}", list.len(), list.join("\n"));
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn train_args_pass_the_arm_variant_to_pearl_train() -> anyhow::Result<()> {
+        let study: StudyConfig = serde_json::from_value(serde_json::json!({
+            "dataset": "d", "world_model": "w", "tasks": "reach-v3",
+            "arms": [
+                {"name": "a", "k": 4},
+                {"name": "b", "k": 4, "refine_out_init": "default", "refine_memory": "future_and_visual"}
+            ]
+        }))?;
+        study.validate()?;
+        let args = |n: &str| {
+            let arm = study.arm(n).unwrap();
+            train_args(&study, arm, &arm_paths(Path::new("out"), &study, arm)).join(" ")
+        };
+        assert!(!args("a").contains("--refine-out-init"), "{}", args("a"));
+        assert!(
+            args("b").contains("--refine-out-init default"),
+            "{}",
+            args("b")
+        );
+        assert!(args("b").contains("--refine-memory future_and_visual"));
+        Ok(())
+    }
 }
