@@ -102,6 +102,10 @@ pub struct TrainArgs {
     /// step 0) or `default` (PyTorch's init; an ablation).
     #[arg(long, value_parser = ["zeros", "default"])]
     pub refine_out_init: Option<String>,
+    /// Weight of the teacher-alignment loss lambda_align (the SFT objective, paper Sec. 3.5;
+    /// default: the preset's, 1). 0 trains the rounds on the action losses alone.
+    #[arg(long)]
+    pub lambda_align: Option<f64>,
     /// Patch size of both vision towers (small preset 8: an 8 x 8 grid per 64 px view; 4 gives
     /// 16 x 16). Must divide the towers' image size.
     #[arg(long)]
@@ -198,6 +202,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
             .map(FutureControl::parse)
             .transpose()?,
         zero_out_proj: x.refine_out_init.as_deref().map(|v| v == "zeros"),
+        lambda_align: x.lambda_align,
         vision_patch: x.vision_patch,
         proprio_history: x.proprio_history,
     };

@@ -44,6 +44,9 @@ pub struct SftOptions {
     pub future_control: Option<FutureControl>,
     /// RefineNet's output projection starts at zero (default) or at PyTorch's default init.
     pub zero_out_proj: Option<bool>,
+    /// Weight of the teacher-alignment loss (paper Tables 9 / 10: 1 on LIBERO, 8 on RoboCasa;
+    /// 0 turns it off, an ablation).
+    pub lambda_align: Option<f64>,
     /// Patch size of both vision towers (their token grid follows it).
     pub vision_patch: Option<usize>,
     /// Proprio states per query P (the data's history window and the encoder's input follow it).
@@ -63,6 +66,7 @@ impl Default for SftOptions {
             memory: None,
             future_control: None,
             zero_out_proj: None,
+            lambda_align: None,
             vision_patch: None,
             proprio_history: None,
         }
@@ -103,6 +107,12 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
     }
     if let Some(z) = o.zero_out_proj {
         cfg.refine.zero_out_proj = z;
+    }
+    if let Some(l) = o.lambda_align {
+        if !(l.is_finite() && l >= 0.0) {
+            anyhow::bail!("--lambda-align {l}: use a finite weight >= 0");
+        }
+        cfg.training.lambda_align = l;
     }
     if let Some(p) = o.vision_patch {
         set_vision_patch(&mut cfg, p)?;

@@ -79,6 +79,10 @@ pub struct Arm {
     /// (PyTorch's init; `pearl train --refine-out-init`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub refine_out_init: Option<String>,
+    /// Weight of the teacher-alignment loss (default: the preset's, 1; `pearl train
+    /// --lambda-align`). 0 trains K rounds on the action losses alone.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lambda_align: Option<f64>,
     /// Evaluate this other arm's checkpoint instead of training one (with `eval_k`).
     #[serde(default)]
     pub from: Option<String>,
@@ -120,10 +124,13 @@ impl Arm {
         self.refine_out_init.as_deref().unwrap_or("zeros")
     }
 
-    /// Trained with the paper's RefineNet memory, the real imagined future and the default
-    /// RefineNet initialisation.
+    /// Trained with the paper's RefineNet memory, the real imagined future, the default
+    /// RefineNet initialisation and the preset's loss weights.
     pub fn is_method(&self) -> bool {
-        self.memory() == "future" && self.control() == "imagined" && self.out_init() == "zeros"
+        self.memory() == "future"
+            && self.control() == "imagined"
+            && self.out_init() == "zeros"
+            && self.lambda_align.is_none()
     }
 
     /// What the arm measures, seed left out: arms with the same variant pool across seeds.
@@ -143,6 +150,9 @@ impl Arm {
         }
         if self.out_init() != "zeros" {
             v.push_str(&format!(", RefineNet out-proj {} init", self.out_init()));
+        }
+        if let Some(l) = self.lambda_align {
+            v.push_str(&format!(", lambda_align {l}"));
         }
         if self.rl.is_some() {
             v.push_str(" + CRG-PRL");
@@ -291,6 +301,12 @@ impl StudyConfig {
                     a.out_init()
                 );
             }
+            if let Some(l) = a.lambda_align.filter(|l| !(l.is_finite() && *l >= 0.0)) {
+                anyhow::bail!(
+                    "arm `{}`: lambda_align {l}: use a finite weight >= 0",
+                    a.name
+                );
+            }
             if let Some(rl) = &a.rl {
                 if a.from.is_none() {
                     anyhow::bail!(
@@ -326,10 +342,11 @@ impl StudyConfig {
                     && src.horizon == a.horizon
                     && src.refine_memory == a.refine_memory
                     && src.future_control == a.future_control
-                    && src.out_init() == a.out_init();
+                    && src.out_init() == a.out_init()
+                    && src.lambda_align == a.lambda_align;
                 if !same {
                     anyhow::bail!(
-                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control / refine_out_init differ from that arm's",
+                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control / refine_out_init / lambda_align differ from that arm's",
                         a.name,
                         src.name
                     );
@@ -362,6 +379,7 @@ mod tests {
             {"name": "k4_zeros", "k": 4, "future_control": "zeros"},
             {"name": "k4_h20", "k": 4, "horizon": 20},
             {"name": "k4_outdef", "k": 4, "refine_out_init": "default"},
+            {"name": "k4_noalign", "k": 4, "lambda_align": 0.0},
             {"name": "k4_eval0", "k": 4, "from": "k4_s0", "eval_k": 0},
             {"name": "k4_rl", "k": 4, "from": "k4_s0", "rl": {"scorer": "learned:r", "steps": 10}}
         ]))?;
@@ -372,6 +390,8 @@ mod tests {
         assert_eq!(v("k4_eval0"), "K=4 (eval K=0)");
         assert_eq!(v("k4_outdef"), "K=4, RefineNet out-proj default init");
         assert!(!s.arm("k4_outdef").unwrap().is_method());
+        assert_eq!(v("k4_noalign"), "K=4, lambda_align 0");
+        assert!(!s.arm("k4_noalign").unwrap().is_method());
         let r = |n: &str| s.reference(s.arm(n).unwrap(), 8).map(|a| a.name.clone());
         assert_eq!(r("k4_s1").as_deref(), Some("k0_s1"));
         assert_eq!(r("k4_zeros").as_deref(), Some("k0_s0"));
@@ -414,6 +434,10 @@ mod tests {
         assert!(
             err(serde_json::json!([{"name": "a", "k": 4, "refine_out_init": "ones"}]))
                 .contains("use `zeros` or `default`")
+        );
+        assert!(
+            err(serde_json::json!([{"name": "a", "k": 4, "lambda_align": -1.0}]))
+                .contains("finite weight >= 0")
         );
         assert!(err(serde_json::json!([
             {"name": "a", "k": 4, "refine_out_init": "default"},

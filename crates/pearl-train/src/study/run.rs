@@ -203,6 +203,7 @@ fn train_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     opt("--refine-memory", arm.refine_memory.clone());
     opt("--future-control", arm.future_control.clone());
     opt("--refine-out-init", arm.refine_out_init.clone());
+    opt("--lambda-align", arm.lambda_align.map(|l| l.to_string()));
     if checkpoint_step(&paths.sft) > 0 {
         opt("--resume", Some(paths.sft.display().to_string()));
     }
@@ -599,7 +600,8 @@ mod tests {
             "dataset": "d", "world_model": "w", "tasks": "reach-v3",
             "arms": [
                 {"name": "a", "k": 4},
-                {"name": "b", "k": 4, "refine_out_init": "default", "refine_memory": "future_and_visual"}
+                {"name": "b", "k": 4, "refine_out_init": "default", "refine_memory": "future_and_visual",
+                 "lambda_align": 0.0}
             ]
         }))?;
         study.validate()?;
@@ -614,6 +616,8 @@ mod tests {
             args("b")
         );
         assert!(args("b").contains("--refine-memory future_and_visual"));
+        assert!(args("b").contains("--lambda-align 0"), "{}", args("b"));
+        assert!(!args("a").contains("--lambda-align"));
         Ok(())
     }
 }
