@@ -1,8 +1,8 @@
 //! Direct f32 matrix products for few rows, without packing.
 //!
 //! The `gemm` crate packs its operands into panels before its micro-kernel runs. For the many
-//! products of the small preset with only a handful of rows (the world model's tokens, the
-//! action head's H queries, RefineNet, one query at batch 1), the packing and dispatch cost as
+//! products of the small preset with only a handful of rows (RefineNet's query slots, the
+//! action head's H queries, the proprio history, at batch 1), the packing and dispatch cost as
 //! much as the arithmetic (`docs/bench_profile_small.md`: `imp_fastcall` beside the
 //! micro-kernel). Here `op(a)` is read in place and `b` streamed once per block of rows, with
 //! AVX2 + FMA register tiles. Each output is a fixed-order sum, so the values do not depend on
@@ -14,8 +14,8 @@ use std::arch::x86_64::*;
 
 use super::Real;
 
-/// Most rows `op(a)` may have for the direct path; above it the `gemm` crate's packed kernel
-/// is faster (measured with `pearl bench`, docs/results.md).
+/// Most rows `op(a)` may have for the direct path: from 24 rows on the `gemm` crate's packed
+/// kernel is faster on the small preset's shapes (`examples/linear_bench.rs`, docs/results.md).
 pub(crate) const MAX_ROWS: usize = 16;
 
 /// `dst (m x n) = [dst +] scale * a op(b)` for row-major `a` (m x k) and `op(b)` = `b` (k x n)
