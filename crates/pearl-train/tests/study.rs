@@ -12,6 +12,7 @@ use pearl_train::study::{self, StudyConfig};
 const FAKE_PEARL: &str = r#"#!/usr/bin/env bash
 set -eu
 echo "$*" >> "$(dirname "$0")/calls.log"
+echo "${PEARL_FUSED:-unset}" >> "$(dirname "$0")/fused.log"
 all="$*"; cmd=$1; shift
 out=""; steps=0; k=0; episodes=0; tasks=""; horizon=8
 while [ $# -gt 0 ]; do
@@ -70,6 +71,23 @@ fn calls(dir: &Path) -> Vec<String> {
         .lines()
         .map(str::to_string)
         .collect()
+}
+
+#[test]
+fn every_command_runs_with_the_study_kernels() -> anyhow::Result<()> {
+    let (dir, exe, cfg) = setup(serde_json::json!([{"name": "k0", "k": 0}]))?;
+    let mut v: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&cfg)?)?;
+    v["fused"] = "attention,linear".into();
+    std::fs::write(&cfg, serde_json::to_string(&v)?)?;
+    let out = dir.path().join("study");
+    assert!(study::dry_run(&cfg, &out)?.contains("PEARL_FUSED=attention,linear"));
+    study::run(&exe, &cfg, &out, 1)?;
+    // The caller's PEARL_FUSED wins over the study's.
+    let want = std::env::var("PEARL_FUSED").unwrap_or_else(|_| "attention,linear".into());
+    let seen = std::fs::read_to_string(dir.path().join("fused.log"))?;
+    assert_eq!(seen.lines().count(), calls(dir.path()).len());
+    assert!(seen.lines().all(|l| l == want), "{seen}");
+    Ok(())
 }
 
 #[test]

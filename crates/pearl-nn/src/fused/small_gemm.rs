@@ -19,15 +19,30 @@ use super::Real;
 pub(crate) const MAX_ROWS: usize = 16;
 
 /// `dst (m x n) = [dst +] scale * a op(b)` for row-major `a` (m x k) and `op(b)` = `b` (k x n)
-/// or, with `bt`, the transpose of a stored (n x k). Returns false (and writes nothing) where
-/// the direct path does not apply: not f32, a transposed `a`, more than [`MAX_ROWS`] rows, or a
-/// CPU without AVX2 / FMA.
+/// or, with `bt`, the transpose of a stored (n x k), where `PEARL_FUSED` enables `small_gemm`
+/// and [`direct`] applies. Returns false (and writes nothing) otherwise.
+///
+/// # Safety
+/// As [`direct`].
+pub(crate) unsafe fn try_gemm<T: Real>(
+    dst: *mut T,
+    dims: (usize, usize, usize),
+    a: (&[T], bool),
+    b: (&[T], bool),
+    accumulate: bool,
+    scale: T,
+) -> bool {
+    // SAFETY: the caller's contract is `direct`'s.
+    super::enabled("small_gemm") && unsafe { direct(dst, dims, a, b, accumulate, scale) }
+}
+
+/// The direct product of [`try_gemm`]; false (nothing written) for what it does not cover:
+/// not f32, a transposed `a`, more than [`MAX_ROWS`] rows, or a CPU without AVX2 / FMA.
 ///
 /// # Safety
 /// `dst` must point to `m * n` writable values, initialised when `accumulate`; `a` and `b` hold
 /// at least `m * k` and `k * n` values.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn try_gemm<T: Real>(
+unsafe fn direct<T: Real>(
     dst: *mut T,
     (m, n, k): (usize, usize, usize),
     (a, at): (&[T], bool),
@@ -35,7 +50,7 @@ pub(crate) unsafe fn try_gemm<T: Real>(
     accumulate: bool,
     scale: T,
 ) -> bool {
-    if T::DTYPE != candle_core::DType::F32 || at || m > MAX_ROWS || !super::enabled("small_gemm") {
+    if T::DTYPE != candle_core::DType::F32 || at || m > MAX_ROWS {
         return false;
     }
     #[cfg(target_arch = "x86_64")]
@@ -298,7 +313,7 @@ mod tests {
                     let mut dst = values(m * n, 3);
                     let before = dst.clone();
                     let done = unsafe {
-                        try_gemm(
+                        direct(
                             dst.as_mut_ptr(),
                             (m, n, k),
                             (&a, false),
@@ -326,7 +341,7 @@ mod tests {
         let a = vec![0f64; 4];
         let mut dst = vec![0f64; 4];
         assert!(!unsafe {
-            try_gemm(
+            direct(
                 dst.as_mut_ptr(),
                 (2, 2, 2),
                 (&a, false),
@@ -339,7 +354,7 @@ mod tests {
         let b = vec![0f32; 4];
         let mut dst = vec![0f32; (MAX_ROWS + 1) * 2];
         assert!(!unsafe {
-            try_gemm(
+            direct(
                 dst.as_mut_ptr(),
                 (MAX_ROWS + 1, 2, 2),
                 (&a, false),
@@ -349,7 +364,7 @@ mod tests {
             )
         });
         assert!(!unsafe {
-            try_gemm(
+            direct(
                 dst.as_mut_ptr(),
                 (2, 2, 2),
                 (&b, true),

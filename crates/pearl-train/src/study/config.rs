@@ -194,6 +194,13 @@ pub struct StudyConfig {
     /// Rounds `pearl bench` times at batch 1 on the first K = 4 method arm's checkpoint.
     #[serde(default = "default_bench_k")]
     pub bench_k: Vec<usize>,
+    /// `PEARL_FUSED` for every command the study runs: the CPU kernels, hence the rounding, its
+    /// arms train and evaluate with (each kernel sums in its own order, so other kernels give
+    /// another trajectory from the same seed). A comma-separated list of `pearl_nn::fused::OPS`,
+    /// `0` (none) or `1` (all); unset: the binary's default. `PEARL_FUSED` in the caller's
+    /// environment wins.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub fused: Option<String>,
     pub arms: Vec<Arm>,
 }
 
@@ -266,6 +273,17 @@ impl StudyConfig {
         }
         if self.jobs == 0 || self.episodes == 0 || self.recipe.steps == 0 {
             anyhow::bail!("jobs, episodes and recipe.steps must be at least 1");
+        }
+        if let Some(f) = self.fused.as_deref().filter(|f| !matches!(*f, "0" | "1")) {
+            if let Some(bad) = f
+                .split(',')
+                .find(|o| !pearl_nn::fused::OPS.contains(&o.trim()))
+            {
+                anyhow::bail!(
+                    "fused: unknown op `{bad}` (use `0`, `1` or a list of {})",
+                    pearl_nn::fused::OPS.join(", ")
+                );
+            }
         }
         let mut seen = HashSet::new();
         for a in &self.arms {
@@ -404,6 +422,24 @@ mod tests {
         );
         assert_eq!(v("k4_rl"), "K=4 + CRG-PRL");
         assert_eq!(s.trained_arm(s.arm("k4_eval0").unwrap()).name, "k4_s0");
+        Ok(())
+    }
+
+    #[test]
+    fn the_fused_kernels_are_checked_by_name() -> anyhow::Result<()> {
+        let with = |fused: &str| {
+            let mut cfg: StudyConfig = serde_json::from_value(serde_json::json!({
+                "dataset": "d", "world_model": "w", "tasks": "reach-v3",
+                "arms": [{"name": "a", "k": 0}]
+            }))?;
+            cfg.fused = Some(fused.into());
+            cfg.validate()
+        };
+        with("0")?;
+        with("1")?;
+        with("attention,linear")?;
+        let e = with("attention,lineer").unwrap_err().to_string();
+        assert!(e.contains("unknown op `lineer`"), "{e}");
         Ok(())
     }
 

@@ -109,6 +109,9 @@ pub fn dry_run(config: &Path, out: &Path) -> anyhow::Result<String> {
     let study = StudyConfig::load(config)?;
     let h0 = study.preset_horizon()?;
     let mut text = String::new();
+    if let Some(f) = &study.fused {
+        text.push_str(&format!("every command with PEARL_FUSED={f}\n"));
+    }
     let mut total = 0.0;
     for arm in &study.arms {
         let steps = run::pending_steps(out, &study, arm);

@@ -119,9 +119,10 @@ fn record_time(paths: &ArmPaths, key: &str, seconds: f64) -> anyhow::Result<()> 
 }
 
 /// Run `pearl ARGS` with stderr (and stdout, unless `stdout_to`) in `log`; `stdout_to` is
-/// written only when the command succeeds.
+/// written only when the command succeeds; `fused` is its `PEARL_FUSED` unless the caller set one.
 fn run_child(
     exe: &Path,
+    fused: Option<&str>,
     args: &[String],
     log: &Path,
     stdout_to: Option<&Path>,
@@ -143,6 +144,9 @@ fn run_child(
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // Several single-threaded arms use the cores better than one two-threaded one.
         cmd.env("RAYON_NUM_THREADS", "1");
+    }
+    if let (Some(f), None) = (fused, std::env::var_os("PEARL_FUSED")) {
+        cmd.env("PEARL_FUSED", f);
     }
     let child = cmd
         .spawn()
@@ -383,7 +387,13 @@ fn run_arm(exe: &Path, out: &Path, study: &StudyConfig, arm: &Arm) -> anyhow::Re
     }
     for step in pending_steps(out, study, arm) {
         let t = Instant::now();
-        run_child(exe, &step.args, &step.log, step.stdout_to.as_deref())?;
+        run_child(
+            exe,
+            study.fused.as_deref(),
+            &step.args,
+            &step.log,
+            step.stdout_to.as_deref(),
+        )?;
         if let Some(key) = step.timing_key {
             record_time(&paths, key, t.elapsed().as_secs_f64())?;
         }
