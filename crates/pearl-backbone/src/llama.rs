@@ -11,6 +11,7 @@
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 use pearl_nn::attention::{merge_heads, scaled_dot_product, split_heads};
+use pearl_nn::fused::swiglu;
 use pearl_nn::linear::{Linear, LoraConfig};
 use pearl_nn::norm::RmsNorm;
 
@@ -140,7 +141,7 @@ impl SwiGlu {
     }
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         self.down
-            .forward(&(self.gate.forward(x)?.silu()? * self.up.forward(x)?)?)
+            .forward(&swiglu(&self.gate.forward(x)?, &self.up.forward(x)?)?)
     }
     fn merge_lora(&self) -> Result<Self> {
         Ok(Self {

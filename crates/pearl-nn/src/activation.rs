@@ -22,7 +22,7 @@ impl Activation {
         match self {
             Activation::Gelu => crate::fused::gelu_erf(x),
             Activation::GeluTanh => crate::fused::gelu_tanh(x),
-            Activation::Silu => x.silu(),
+            Activation::Silu => crate::fused::silu(x),
             Activation::Relu => x.relu(),
         }
     }

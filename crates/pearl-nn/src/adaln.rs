@@ -50,7 +50,9 @@ impl AdaLnModulation {
 
     /// `cond`: (B, cond_dim) -> `chunks` tensors of shape (B, dim).
     pub fn forward(&self, cond: &Tensor) -> Result<Vec<Tensor>> {
-        self.linear.forward(&cond.silu()?)?.chunk(self.chunks, 1)
+        self.linear
+            .forward(&crate::fused::silu(cond)?)?
+            .chunk(self.chunks, 1)
     }
 
     pub fn params(cond_dim: usize, dim: usize, chunks: usize) -> usize {

@@ -17,6 +17,7 @@ use candle_transformers::models::stable_diffusion::unet_2d_blocks::{
 };
 use candle_transformers::models::stable_diffusion::vae::{AutoEncoderKL, AutoEncoderKLConfig};
 use pearl_nn::conv::Conv2d as SmallConv;
+use pearl_nn::fused::silu;
 use pearl_nn::rng::Rng;
 
 use crate::config::SmallVaeConfig;
@@ -130,7 +131,8 @@ impl KlEncoder {
             h = d.forward(&h)?;
         }
         let h = self.norm_out.forward(&self.mid.forward(&h, None)?)?;
-        self.quant_conv.forward(&self.conv_out.forward(&h.silu()?)?)
+        self.quant_conv
+            .forward(&self.conv_out.forward(&h.apply(&silu)?)?)
     }
 }
 
@@ -261,9 +263,11 @@ impl SmallVae {
     pub fn posterior(&self, images: &Tensor) -> Result<(Tensor, Tensor)> {
         let mut h = self.enc_in.forward(&((images * 2.0)? - 1.0)?)?;
         for (n, c) in &self.enc_down {
-            h = c.forward(&n.forward(&h)?.silu()?)?;
+            h = c.forward(&n.forward(&h)?.apply(&silu)?)?;
         }
-        let m = self.enc_out.forward(&self.enc_norm.forward(&h)?.silu()?)?;
+        let m = self
+            .enc_out
+            .forward(&self.enc_norm.forward(&h)?.apply(&silu)?)?;
         split_moments(&m, self.cfg.latent_channels)
     }
 
@@ -272,10 +276,14 @@ impl SmallVae {
         let mut h = self.dec_in.forward(z)?;
         for (n, c) in &self.dec_up {
             let (_, _, hh, ww) = h.dims4()?;
-            let u = n.forward(&h)?.silu()?.upsample_nearest2d(2 * hh, 2 * ww)?;
+            let u = n
+                .forward(&h)?
+                .apply(&silu)?
+                .upsample_nearest2d(2 * hh, 2 * ww)?;
             h = c.forward(&u)?;
         }
-        self.dec_out.forward(&self.dec_norm.forward(&h)?.silu()?)
+        self.dec_out
+            .forward(&self.dec_norm.forward(&h)?.apply(&silu)?)
     }
 
     /// Training loss: reconstruction MSE (in [-1, 1] space) + `beta_kl` * KL(q(z|x) || N(0, I))

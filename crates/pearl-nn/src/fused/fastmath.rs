@@ -1,4 +1,5 @@
-//! `erf` and `exp` in f32 as branch-free polynomials, so the GELU and softmax loops vectorise.
+//! `erf`, `exp` and `tanh` in f32 as branch-free polynomials, so the GELU, SiLU and softmax
+//! loops vectorise.
 //!
 //! libm's `erff` (what candle's CPU `erf` calls) and glibc's `expf` are scalar calls with range
 //! branches: together ~15 % of an SFT step's profile. Both functions here are plain arithmetic
@@ -10,6 +11,10 @@
 //! - `exp`: Cephes' `expf`: `exp(x) = 2^n exp(r)`, `n = floor(x log2 e + 1/2)`, `r = x - n ln 2`
 //!   (ln 2 split in two for exactness), `exp(r)` by a degree-7 polynomial, `2^n` by writing the
 //!   exponent bits.
+//! - `tanh`: the rational approximation Eigen's `generic_fast_tanh_float` uses (odd degree-13
+//!   numerator over an even degree-6 denominator, `x` clamped to +-7.9053, `x` itself below
+//!   4e-4). glibc's `tanhf` (what `f32::tanh` calls) goes through `expm1f`: 8 % of a batch-8
+//!   query's profile in the tanh GELU.
 
 const ALPHA: [f32; 7] = [
     -2.726_142_3e-10,
@@ -76,8 +81,68 @@ pub(crate) fn exp_f32(x: f32) -> f32 {
     }
 }
 
+/// Eigen's `generic_fast_tanh_float` numerator (odd powers 1..13) and denominator (even
+/// powers 0..6) coefficients, lowest degree first.
+const TANH_ALPHA: [f32; 7] = [
+    4.893_524_6e-3,
+    6.372_619_3e-4,
+    1.485_722_4e-5,
+    5.122_297e-8,
+    -8.604_672e-11,
+    2.000_188e-13,
+    -2.760_768_5e-16,
+];
+const TANH_BETA: [f32; 4] = [
+    4.893_525_2e-3,
+    2.268_434_7e-3,
+    1.185_347_1e-4,
+    1.198_258_4e-6,
+];
+/// Beyond this `tanh` is +-1 to within the approximation's error.
+const TANH_CLAMP: f32 = 7.905_311;
+/// Below this `tanh(x) = x` in f32.
+const TANH_TINY: f32 = 4e-4;
+
+/// Fast f32 `tanh` (relative error below 5e-7; see the test).
+#[inline(always)]
+pub(crate) fn tanh_f32(x: f32) -> f32 {
+    let xc = x.clamp(-TANH_CLAMP, TANH_CLAMP);
+    let x2 = xc * xc;
+    let p = TANH_ALPHA[..6]
+        .iter()
+        .rev()
+        .fold(TANH_ALPHA[6], |p, &a| p * x2 + a);
+    let q = TANH_BETA[..3]
+        .iter()
+        .rev()
+        .fold(TANH_BETA[3], |q, &b| q * x2 + b);
+    if x.abs() < TANH_TINY {
+        x
+    } else {
+        xc * p / q
+    }
+}
+
 #[cfg(test)]
 mod tests {
+    #[test]
+    fn tanh_matches_f64() {
+        let mut worst = 0f64;
+        for i in -120_000..=120_000 {
+            let x = (i as f64 * 1e-4) as f32;
+            let want = (x as f64).tanh();
+            let got = super::tanh_f32(x) as f64;
+            worst = worst.max((got - want).abs() / want.abs().max(1e-30));
+        }
+        assert!(worst < 5e-7, "max relative error {worst}");
+        assert_eq!(super::tanh_f32(0.0), 0.0);
+        assert_eq!(super::tanh_f32(1e-5), 1e-5);
+        assert_eq!(super::tanh_f32(-3.0), -super::tanh_f32(3.0));
+        assert!((super::tanh_f32(1e4) - 1.0).abs() < 5e-7);
+        assert!((super::tanh_f32(f32::NEG_INFINITY) + 1.0).abs() < 5e-7);
+        assert!(super::tanh_f32(f32::NAN).is_nan());
+    }
+
     #[test]
     fn exp_matches_f64() {
         let mut worst = 0f64;

@@ -9,7 +9,7 @@
 use candle_core::{CustomOp1, CustomOp2, Result, Tensor};
 
 use super::kernel::{fused1, grad1, kernel_op, same_len, Args, Kernel, Out};
-use super::{rows, supported, Real};
+use super::{map, map2, supported, Real};
 
 /// Exact (erf) GELU; fused on the CPU for f32/f64, candle's `gelu_erf` otherwise.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
@@ -20,19 +20,26 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     )
 }
 
-/// tanh-approximated GELU; fused on the CPU for f32/f64, candle's `gelu` otherwise.
+/// tanh-approximated GELU; fused on the CPU for f32/f64, candle's `gelu` otherwise. Its `tanh`
+/// is the fast f32 one when the op `tanh` is enabled, else the standard library's.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    fused1(
-        supported("gelu", &[x]).then_some(Gelu { kind: Kind::Tanh }),
-        x,
-        || x.gelu(),
-    )
+    let kind = if super::enabled("tanh") {
+        Kind::Tanh
+    } else {
+        Kind::TanhStd
+    };
+    fused1(supported("gelu", &[x]).then_some(Gelu { kind }), x, || {
+        x.gelu()
+    })
 }
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 enum Kind {
     Erf,
+    /// With [`Real::tanh`] (fast in f32).
     Tanh,
+    /// With [`Real::tanh_std`]: the numerics before the fast `tanh`.
+    TanhStd,
 }
 
 const SQRT_TWO_OVER_PI: f64 = 0.797_884_560_802_865_4;
@@ -46,11 +53,15 @@ fn value<T: Real>(kind: Kind, v: T) -> T {
         Kind::Erf => {
             ((T::from_f64(std::f64::consts::FRAC_1_SQRT_2) * v).erf() + T::one()) * half * v
         }
-        Kind::Tanh => {
-            let u = T::from_f64(SQRT_TWO_OVER_PI) * v * (T::one() + T::from_f64(COEF) * v * v);
-            half * v * (T::one() + u.tanh())
-        }
+        Kind::Tanh => half * v * (T::one() + tanh_arg(v).tanh()),
+        Kind::TanhStd => half * v * (T::one() + tanh_arg(v).tanh_std()),
     }
+}
+
+/// `sqrt(2/pi) (x + 0.044715 x^3)`, the tanh GELU's argument.
+#[inline(always)]
+fn tanh_arg<T: Real>(v: T) -> T {
+    T::from_f64(SQRT_TWO_OVER_PI) * v * (T::one() + T::from_f64(COEF) * v * v)
 }
 
 #[inline(always)]
@@ -62,38 +73,17 @@ fn derivative<T: Real>(kind: Kind, v: T) -> T {
             let pdf = T::from_f64(INV_SQRT_TWO_PI) * (T::from_f64(-0.5) * v * v).exp();
             cdf + v * pdf
         }
-        Kind::Tanh => {
-            let c = T::from_f64(SQRT_TWO_OVER_PI);
-            let a = T::from_f64(COEF);
-            let t = (c * v * (T::one() + a * v * v)).tanh();
-            let du = c * (T::one() + T::from_f64(3.0) * a * v * v);
-            half * (T::one() + t) + half * v * (T::one() - t * t) * du
-        }
+        Kind::Tanh => tanh_derivative(v, tanh_arg(v).tanh()),
+        Kind::TanhStd => tanh_derivative(v, tanh_arg(v).tanh_std()),
     }
 }
 
-/// Elementwise work is split into rows of this many values for the row-parallel driver.
-const CHUNK: usize = 1024;
-
-/// `f(x[i])` for every value. Zipped slices (no indexing, so no bounds checks) and a `kind`
-/// fixed per call let the loop vectorise.
-fn map<T: Real>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
-    rows(x.len(), CHUNK, |r, o| {
-        let xs = &x[r * CHUNK..r * CHUNK + o.len()];
-        for (o, &v) in o.iter_mut().zip(xs) {
-            *o = f(v);
-        }
-    })
-}
-
-/// `f(x[i], g[i])` for every value, like [`map`].
-fn map2<T: Real>(x: &[T], g: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
-    rows(x.len(), CHUNK, |r, o| {
-        let span = r * CHUNK..r * CHUNK + o.len();
-        for ((o, &v), &gv) in o.iter_mut().zip(&x[span.clone()]).zip(&g[span]) {
-            *o = f(v, gv);
-        }
-    })
+/// The tanh GELU's derivative given `t = tanh(tanh_arg(v))`.
+#[inline(always)]
+fn tanh_derivative<T: Real>(v: T, t: T) -> T {
+    let half = T::from_f64(0.5);
+    let du = T::from_f64(SQRT_TWO_OVER_PI) * (T::one() + T::from_f64(3.0 * COEF) * v * v);
+    half * (T::one() + t) + half * v * (T::one() - t * t) * du
 }
 
 struct Gelu {
@@ -107,7 +97,7 @@ impl Kernel<1> for Gelu {
     fn op_name(&self) -> &'static str {
         match self.kind {
             Kind::Erf => "fused-gelu-erf",
-            Kind::Tanh => "fused-gelu-tanh",
+            Kind::Tanh | Kind::TanhStd => "fused-gelu-tanh",
         }
     }
 
@@ -115,6 +105,7 @@ impl Kernel<1> for Gelu {
         let y = match self.kind {
             Kind::Erf => map(x, |v| value(Kind::Erf, v)),
             Kind::Tanh => map(x, |v| value(Kind::Tanh, v)),
+            Kind::TanhStd => map(x, |v| value(Kind::TanhStd, v)),
         };
         Ok((y, l.shape().clone()))
     }
@@ -141,6 +132,7 @@ impl Kernel<2> for GeluBwd {
         let dx = match self.kind {
             Kind::Erf => map2(x, g, |v, gv| gv * derivative(Kind::Erf, v)),
             Kind::Tanh => map2(x, g, |v, gv| gv * derivative(Kind::Tanh, v)),
+            Kind::TanhStd => map2(x, g, |v, gv| gv * derivative(Kind::TanhStd, v)),
         };
         Ok((dx, l.shape().clone()))
     }
@@ -169,6 +161,12 @@ mod tests {
         for x in cases(DType::F32)? {
             compare(&x, &|t| gelu_erf(&t[0]), &|t| t[0].gelu_erf())?;
             compare(&x, &|t| gelu_tanh(&t[0]), &|t| t[0].gelu())?;
+            let std_tanh = |t: &[Tensor]| {
+                t[0].apply_op1(Gelu {
+                    kind: Kind::TanhStd,
+                })
+            };
+            compare(&x, &std_tanh, &|t| t[0].gelu())?;
         }
         Ok(())
     }

@@ -25,6 +25,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod modulate;
 pub mod rms_norm;
+pub mod silu;
 mod small_gemm;
 pub mod softmax;
 
@@ -35,6 +36,7 @@ pub use layer_norm::{layer_norm, layer_norm_composite, layer_norm_no_affine};
 pub use linear::{linear, linear_composite};
 pub use modulate::{modulate, modulate_composite};
 pub use rms_norm::{rms_norm, rms_norm_composite};
+pub use silu::{silu, swiglu, swiglu_composite};
 pub use softmax::{softmax_last_dim, softmax_last_dim_composite};
 
 #[cfg(test)]
@@ -48,12 +50,14 @@ pub(crate) trait Real: WithDType {
     fn sqrt(self) -> Self;
     fn exp(self) -> Self;
     fn tanh(self) -> Self;
+    /// The standard library's `tanh` (glibc's `tanhf` for f32).
+    fn tanh_std(self) -> Self;
     fn erf(self) -> Self;
     fn maxf(self, other: Self) -> Self;
 }
 
 macro_rules! impl_real {
-    ($t:ident, $erf:path, $exp:path) => {
+    ($t:ident, $erf:path, $exp:path, $tanh:path) => {
         impl Real for $t {
             #[inline(always)]
             fn sqrt(self) -> Self {
@@ -65,6 +69,10 @@ macro_rules! impl_real {
             }
             #[inline(always)]
             fn tanh(self) -> Self {
+                $tanh(self)
+            }
+            #[inline(always)]
+            fn tanh_std(self) -> Self {
                 $t::tanh(self)
             }
             #[inline(always)]
@@ -78,13 +86,20 @@ macro_rules! impl_real {
         }
     };
 }
-// f32 uses the vectorisable erf / exp of `fastmath`; f64 (what the finite-difference checks
-// run in) the exact library functions.
-impl_real!(f32, fastmath::erf_f32, fastmath::exp_f32);
-impl_real!(f64, candle_core::cpu::erf::erf_f64, f64::exp);
+// f32 uses the vectorisable erf / exp / tanh of `fastmath`; f64 (what the finite-difference
+// checks run in) the exact library functions.
+impl_real!(
+    f32,
+    fastmath::erf_f32,
+    fastmath::exp_f32,
+    fastmath::tanh_f32
+);
+impl_real!(f64, candle_core::cpu::erf::erf_f64, f64::exp, f64::tanh);
 
-/// The fused ops, by the names `PEARL_FUSED` takes.
-pub const OPS: [&str; 9] = [
+/// The fused ops, by the names `PEARL_FUSED` takes. `tanh` is a switch rather than an op: the
+/// tanh GELU's `tanh` in f32 is `fastmath`'s with it, glibc's `tanhf` without (so a list from
+/// before it, as a study config pins, keeps its numerics).
+pub const OPS: [&str; 11] = [
     "attention",
     "gelu",
     "layer_norm",
@@ -94,6 +109,8 @@ pub const OPS: [&str; 9] = [
     "gated",
     "linear",
     "small_gemm",
+    "silu",
+    "tanh",
 ];
 
 /// The ops fused when `PEARL_FUSED` is unset: all of them. Against the composite expressions
@@ -101,7 +118,7 @@ pub const OPS: [&str; 9] = [
 /// 0.74x-0.92x, except the K = 4 batch-1 query (1.07x, within noise) (docs/results.md,
 /// "Against PyTorch eager, before and after"); `small_gemm` on top makes the SFT step 0.94x-0.96x
 /// and leaves the queries within noise ("A direct GEMM for few rows").
-pub const DEFAULT_OPS: [&str; 9] = OPS;
+pub const DEFAULT_OPS: [&str; 11] = OPS;
 
 /// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`
 /// every op; `0` / `off` / `none` none (every wrapper evaluates its composite expression, the
@@ -200,6 +217,30 @@ pub(crate) fn rows<T: Real>(len: usize, d: usize, f: impl Fn(usize, &mut [T]) + 
     let mut out = vec![T::zero(); len];
     for_rows(&mut out, d, f);
     out
+}
+
+/// Elementwise work is split into rows of this many values for the row-parallel driver.
+const CHUNK: usize = 1024;
+
+/// `f(x[i])` for every value. Zipped slices (no indexing, so no bounds checks) let the loop
+/// vectorise when `f` is plain arithmetic.
+pub(crate) fn map<T: Real>(x: &[T], f: impl Fn(T) -> T + Sync) -> Vec<T> {
+    rows(x.len(), CHUNK, |r, o| {
+        let xs = &x[r * CHUNK..r * CHUNK + o.len()];
+        for (o, &v) in o.iter_mut().zip(xs) {
+            *o = f(v);
+        }
+    })
+}
+
+/// `f(x[i], y[i])` for every value, like [`map`].
+pub(crate) fn map2<T: Real>(x: &[T], y: &[T], f: impl Fn(T, T) -> T + Sync) -> Vec<T> {
+    rows(x.len(), CHUNK, |r, o| {
+        let span = r * CHUNK..r * CHUNK + o.len();
+        for ((o, &v), &w) in o.iter_mut().zip(&x[span.clone()]).zip(&y[span]) {
+            *o = f(v, w);
+        }
+    })
 }
 
 /// A packed gradient buffer `[head (n values) | tail]`: `f` fills the head and returns the
