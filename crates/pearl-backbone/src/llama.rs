@@ -5,13 +5,13 @@
 //!
 //! Takes `inputs_embeds` and an additive attention mask `(B | 1, 1, T, T)`, returns all
 //! final-layer hidden states after the final norm. GQA; RoPE in HF's `rotate_half` layout
-//! (hand-written in train mode, candle's fused `rotary_emb::rope`, the same half-split layout,
+//! (`pearl_nn::fused::rope`, with a backward, in train mode; candle's fused `rotary_emb::rope`, the same half-split layout,
 //! in inference).
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 use pearl_nn::attention::{merge_heads, scaled_dot_product, split_heads};
-use pearl_nn::fused::swiglu;
+use pearl_nn::fused::{rope, swiglu};
 use pearl_nn::linear::{Linear, LoraConfig};
 use pearl_nn::norm::RmsNorm;
 
@@ -35,21 +35,9 @@ pub fn rope_tables(
     Ok((freqs.cos()?.to_dtype(dtype)?, freqs.sin()?.to_dtype(dtype)?))
 }
 
-/// HF `apply_rotary_pos_emb` with `rotate_half`, from differentiable ops.
-/// `x`: (B, H, T, Dh); `cos`, `sin`: (B, T, Dh / 2).
-pub fn rope_rotate_half(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
-    let dh = x.dim(D::Minus1)?;
-    let cos = Tensor::cat(&[cos, cos], D::Minus1)?.unsqueeze(1)?;
-    let sin = Tensor::cat(&[sin, sin], D::Minus1)?.unsqueeze(1)?;
-    let x1 = x.narrow(D::Minus1, 0, dh / 2)?;
-    let x2 = x.narrow(D::Minus1, dh / 2, dh - dh / 2)?;
-    let rot = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
-    x.broadcast_mul(&cos)? + rot.broadcast_mul(&sin)?
-}
-
 fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor, train: bool) -> Result<Tensor> {
     if train {
-        rope_rotate_half(x, cos, sin)
+        rope(x, cos, sin)
     } else {
         candle_nn::rotary_emb::rope(&x.contiguous()?, &cos.contiguous()?, &sin.contiguous()?)
     }
@@ -317,6 +305,7 @@ pub fn default_positions(t: usize, dev: &Device) -> Result<Tensor> {
 mod tests {
     use super::*;
     use crate::vit::max_abs_diff;
+    use pearl_nn::fused::rope_composite;
     use pearl_nn::rng::Rng;
 
     #[test]
@@ -329,7 +318,7 @@ mod tests {
             &dev,
         )?;
         let (c, s) = rope_tables(&pos, 8, 10000.0, DType::F32)?;
-        let a = rope_rotate_half(&x, &c, &s)?;
+        let a = rope_composite(&x, &c, &s)?;
         let b = candle_nn::rotary_emb::rope(&x, &c, &s)?;
         assert!(max_abs_diff(&a, &b)? < 1e-5);
         // The interleaved variant is a different layout.

@@ -25,6 +25,7 @@ pub mod layer_norm;
 pub mod linear;
 pub mod modulate;
 pub mod rms_norm;
+pub mod rope;
 pub mod silu;
 mod small_gemm;
 pub mod softmax;
@@ -36,6 +37,7 @@ pub use layer_norm::{layer_norm, layer_norm_composite, layer_norm_no_affine};
 pub use linear::{linear, linear_composite};
 pub use modulate::{modulate, modulate_composite};
 pub use rms_norm::{rms_norm, rms_norm_composite};
+pub use rope::{rope, rope_composite};
 pub use silu::{silu, swiglu, swiglu_composite};
 pub use softmax::{softmax_last_dim, softmax_last_dim_composite};
 
@@ -99,7 +101,7 @@ impl_real!(f64, candle_core::cpu::erf::erf_f64, f64::exp, f64::tanh);
 /// The fused ops, by the names `PEARL_FUSED` takes. `tanh` is a switch rather than an op: the
 /// tanh GELU's `tanh` in f32 is `fastmath`'s with it, glibc's `tanhf` without (so a list from
 /// before it, as a study config pins, keeps its numerics).
-pub const OPS: [&str; 11] = [
+pub const OPS: [&str; 12] = [
     "attention",
     "gelu",
     "layer_norm",
@@ -111,6 +113,7 @@ pub const OPS: [&str; 11] = [
     "small_gemm",
     "silu",
     "tanh",
+    "rope",
 ];
 
 /// The ops fused when `PEARL_FUSED` is unset: all of them. Against the composite expressions
@@ -118,7 +121,7 @@ pub const OPS: [&str; 11] = [
 /// 0.74x-0.92x, except the K = 4 batch-1 query (1.07x, within noise) (docs/results.md,
 /// "Against PyTorch eager, before and after"); `small_gemm` on top makes the SFT step 0.94x-0.96x
 /// and leaves the queries within noise ("A direct GEMM for few rows").
-pub const DEFAULT_OPS: [&str; 11] = OPS;
+pub const DEFAULT_OPS: [&str; 12] = OPS;
 
 /// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`
 /// every op; `0` / `off` / `none` none (every wrapper evaluates its composite expression, the
