@@ -92,12 +92,7 @@ const TANH_ALPHA: [f32; 7] = [
     2.000_188e-13,
     -2.760_768_5e-16,
 ];
-const TANH_BETA: [f32; 4] = [
-    4.893_525_2e-3,
-    2.268_434_7e-3,
-    1.185_347_1e-4,
-    1.198_258_4e-6,
-];
+const TANH_BETA: [f32; 4] = [4.893_525e-3, 2.268_434_7e-3, 1.185_347_1e-4, 1.198_258_4e-6];
 /// Beyond this `tanh` is +-1 to within the approximation's error.
 const TANH_CLAMP: f32 = 7.905_311;
 /// Below this `tanh(x) = x` in f32.
