@@ -20,6 +20,24 @@ pub fn scaled_dot_product(
         // Differentiable: fused CPU kernel (f32/f64) or the composite expression.
         return crate::fused::attention(q, k, v, mask, scale);
     }
+    if crate::fused::enabled("infer_attention") {
+        // At inference the fused kernel also saves the transposed-K copy, the broadcast mask
+        // sum and candle's scalar-`exp` softmax; where it does not apply, candle's path below.
+        if let Some(y) = crate::fused::attention_fused_only(q, k, v, mask, scale)? {
+            return Ok(y);
+        }
+    }
+    inference_attention(q, k, v, mask, scale)
+}
+
+/// Inference attention with candle's fused softmax (no backward).
+fn inference_attention(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    scale: f64,
+) -> Result<Tensor> {
     let q = (q.contiguous()? * scale)?;
     let mut att = q.matmul(&k.contiguous()?.transpose(2, 3)?.contiguous()?)?;
     if let Some(m) = mask {
@@ -126,6 +144,11 @@ mod tests {
         let a = scaled_dot_product(&q, &k, &v, Some(&mask), true)?;
         let b = scaled_dot_product(&q, &k.narrow(2, 0, 4)?, &v.narrow(2, 0, 4)?, None, false)?;
         let d = (a - b)?.abs()?.max_all()?.to_scalar::<f32>()?;
+        assert!(d < 1e-5, "{d}");
+        // The fused kernel at inference agrees with candle's softmax path.
+        let fused = crate::fused::attention(&q, &k, &v, Some(&mask), 0.5)?;
+        let candle = inference_attention(&q, &k, &v, Some(&mask), 0.5)?;
+        let d = (fused - candle)?.abs()?.max_all()?.to_scalar::<f32>()?;
         assert!(d < 1e-5, "{d}");
         Ok(())
     }

@@ -28,6 +28,21 @@ pub fn attention(
     })
 }
 
+/// The fused kernel's [`attention`] where it applies to these inputs, else `None` (the caller
+/// picks its own fallback).
+pub fn attention_fused_only(
+    q: &Tensor,
+    k: &Tensor,
+    v: &Tensor,
+    mask: Option<&Tensor>,
+    scale: f64,
+) -> Result<Option<Tensor>> {
+    match plan(q, k, v, mask, scale)? {
+        Some(op) => fused3(Some(op), (q, k, v), || unreachable!("op given")).map(Some),
+        None => Ok(None),
+    }
+}
+
 /// The differentiable composite expression.
 pub fn attention_composite(
     q: &Tensor,

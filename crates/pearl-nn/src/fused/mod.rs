@@ -30,7 +30,7 @@ pub mod silu;
 mod small_gemm;
 pub mod softmax;
 
-pub use attention::{attention, attention_composite};
+pub use attention::{attention, attention_composite, attention_fused_only};
 pub use gated::{gate_mul, gate_mul_composite, gated_residual, gated_residual_composite};
 pub use gelu::{gelu_erf, gelu_tanh};
 pub use layer_norm::{layer_norm, layer_norm_composite, layer_norm_no_affine};
@@ -98,10 +98,11 @@ impl_real!(
 );
 impl_real!(f64, candle_core::cpu::erf::erf_f64, f64::exp, f64::tanh);
 
-/// The fused ops, by the names `PEARL_FUSED` takes. `tanh` is a switch rather than an op: the
-/// tanh GELU's `tanh` in f32 is `fastmath`'s with it, glibc's `tanhf` without (so a list from
-/// before it, as a study config pins, keeps its numerics).
-pub const OPS: [&str; 12] = [
+/// The fused ops, by the names `PEARL_FUSED` takes. Two are switches rather than ops, so that a
+/// list from before them (as a study config pins) keeps its numerics: `tanh` (the tanh GELU's
+/// `tanh` in f32 is `fastmath`'s with it, glibc's `tanhf` without) and `infer_attention` (the
+/// fused attention kernel also at inference, where it is otherwise used only in training).
+pub const OPS: [&str; 13] = [
     "attention",
     "gelu",
     "layer_norm",
@@ -114,6 +115,7 @@ pub const OPS: [&str; 12] = [
     "silu",
     "tanh",
     "rope",
+    "infer_attention",
 ];
 
 /// The ops fused when `PEARL_FUSED` is unset: all of them. Against the composite expressions
@@ -121,7 +123,7 @@ pub const OPS: [&str; 12] = [
 /// 0.74x-0.92x, except the K = 4 batch-1 query (1.07x, within noise) (docs/results.md,
 /// "Against PyTorch eager, before and after"); `small_gemm` on top makes the SFT step 0.94x-0.96x
 /// and leaves the queries within noise ("A direct GEMM for few rows").
-pub const DEFAULT_OPS: [&str; 12] = OPS;
+pub const DEFAULT_OPS: [&str; 13] = OPS;
 
 /// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`
 /// every op; `0` / `off` / `none` none (every wrapper evaluates its composite expression, the
