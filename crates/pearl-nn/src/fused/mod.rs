@@ -122,7 +122,9 @@ pub const OPS: [&str; 13] = [
 /// (`PEARL_FUSED=0`) they make the SFT step 0.80x (batch 8) / 0.68x (batch 32) and the queries
 /// 0.74x-0.92x, except the K = 4 batch-1 query (1.07x, within noise) (docs/results.md,
 /// "Against PyTorch eager, before and after"); `small_gemm` on top makes the SFT step 0.94x-0.96x
-/// and leaves the queries within noise ("A direct GEMM for few rows").
+/// and leaves the queries within noise ("A direct GEMM for few rows"); `silu`, `tanh`, `rope` and
+/// `infer_attention` make the queries 0.75x-0.96x and leave the SFT step within noise ("SiLU /
+/// SwiGLU, a fast tanh, RoPE with a backward, the fused attention at inference").
 pub const DEFAULT_OPS: [&str; 13] = OPS;
 
 /// Which ops of [`OPS`] run fused, from `PEARL_FUSED`: unset means [`DEFAULT_OPS`]; `1` / `all`
