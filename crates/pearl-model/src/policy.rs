@@ -101,6 +101,7 @@ impl PearlPolicy {
             refine_net: RefineNet::new(r, vb.pp("refine_net"))?,
             patch: wm.patch,
             detach_world_model: r.detach_world_model,
+            detach_trunk: r.detach_trunk,
             future_control: r.future_control,
             future_bank: Default::default(),
         };

@@ -106,6 +106,10 @@ pub struct TrainArgs {
     /// default: the preset's, 1). 0 trains the rounds on the action losses alone.
     #[arg(long)]
     pub lambda_align: Option<f64>,
+    /// The refinement rounds read the trunk (z_vis, z_k) through a stop-gradient, so the action
+    /// loss reaches the trunk only along z_K's identity path (an ablation control).
+    #[arg(long)]
+    pub detach_trunk: bool,
     /// Patch size of both vision towers (small preset 8: an 8 x 8 grid per 64 px view; 4 gives
     /// 16 x 16). Must divide the towers' image size.
     #[arg(long)]
@@ -203,6 +207,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
             .transpose()?,
         zero_out_proj: x.refine_out_init.as_deref().map(|v| v == "zeros"),
         lambda_align: x.lambda_align,
+        detach_trunk: x.detach_trunk.then_some(true),
         vision_patch: x.vision_patch,
         proprio_history: x.proprio_history,
     };

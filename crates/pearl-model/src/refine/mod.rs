@@ -60,6 +60,12 @@ pub struct RefineConfig {
     /// PyTorch's default init (an ablation: `--refine-out-init default`).
     #[serde(default = "zero_out_proj_default")]
     pub zero_out_proj: bool,
+    /// The rounds read the trunk's `z_vis` and `z_k` through a stop-gradient, so the action loss
+    /// reaches the trunk only along the identity path of `z_K = z_0 + sum_k w_k delta_k` and the
+    /// rounds' own modules train on their edit alone. An ablation control (not in the paper):
+    /// does the gradient through the rounds cost the shared trunk? Off by default.
+    #[serde(default)]
+    pub detach_trunk: bool,
 }
 
 fn zero_out_proj_default() -> bool {
@@ -117,6 +123,7 @@ impl RefineConfig {
             memory: RefineMemory::Future,
             future_control: FutureControl::Imagined,
             zero_out_proj: true,
+            detach_trunk: false,
         }
     }
 

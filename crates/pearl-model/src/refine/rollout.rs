@@ -54,6 +54,8 @@ pub struct RefinementLoop {
     pub refine_net: RefineNet,
     pub patch: [usize; 3],
     pub detach_world_model: bool,
+    /// [`super::RefineConfig::detach_trunk`].
+    pub detach_trunk: bool,
     /// What the FutureEncoder reads (the imagined future, or an ablation control).
     pub future_control: FutureControl,
     /// Recent inference-time futures, for `FutureControl::Shuffled` at batch 1.
@@ -169,14 +171,22 @@ impl RefinementLoop {
                 self.schedule.max_rounds()
             );
         }
-        let q_anchor = self.composer.anchor(z_vis, train)?;
+        let trunk = |t: &Tensor| {
+            if self.detach_trunk {
+                t.detach()
+            } else {
+                t.clone()
+            }
+        };
+        let z_vis_in = trunk(z_vis);
+        let q_anchor = self.composer.anchor(&z_vis_in, train)?;
         let mut z = z_0.clone();
         let mut rounds = Vec::with_capacity(k_rounds);
         for k in 0..k_rounds {
             let noise = noise.ok_or_else(|| {
                 candle_core::Error::Msg("K > 0 needs a rollout-noise template".into())
             })?;
-            let r = self.round(wm, z_vis, &q_anchor, &z, k, noise, train)?;
+            let r = self.round(wm, &z_vis_in, &q_anchor, &trunk(&z), k, noise, train)?;
             z = self.schedule.write_back_update(&z, &r.delta, k)?;
             rounds.push(r);
         }

@@ -44,6 +44,8 @@ pub struct SftOptions {
     pub future_control: Option<FutureControl>,
     /// RefineNet's output projection starts at zero (default) or at PyTorch's default init.
     pub zero_out_proj: Option<bool>,
+    /// The rounds read the trunk through a stop-gradient (`RefineConfig::detach_trunk`).
+    pub detach_trunk: Option<bool>,
     /// Weight of the teacher-alignment loss (paper Tables 9 / 10: 1 on LIBERO, 8 on RoboCasa;
     /// 0 turns it off, an ablation).
     pub lambda_align: Option<f64>,
@@ -66,6 +68,7 @@ impl Default for SftOptions {
             memory: None,
             future_control: None,
             zero_out_proj: None,
+            detach_trunk: None,
             lambda_align: None,
             vision_patch: None,
             proprio_history: None,
@@ -107,6 +110,9 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
     }
     if let Some(z) = o.zero_out_proj {
         cfg.refine.zero_out_proj = z;
+    }
+    if let Some(d) = o.detach_trunk {
+        cfg.refine.detach_trunk = d;
     }
     if let Some(l) = o.lambda_align {
         if !(l.is_finite() && l >= 0.0) {

@@ -83,6 +83,10 @@ pub struct Arm {
     /// --lambda-align`). 0 trains K rounds on the action losses alone.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lambda_align: Option<f64>,
+    /// The rounds read the trunk through a stop-gradient (`pearl train --detach-trunk`): does
+    /// the action gradient through the rounds cost the shared trunk?
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub detach_trunk: bool,
     /// Evaluate this other arm's checkpoint instead of training one (with `eval_k`).
     #[serde(default)]
     pub from: Option<String>,
@@ -131,6 +135,7 @@ impl Arm {
             && self.control() == "imagined"
             && self.out_init() == "zeros"
             && self.lambda_align.is_none()
+            && !self.detach_trunk
     }
 
     /// What the arm measures, seed left out: arms with the same variant pool across seeds.
@@ -153,6 +158,9 @@ impl Arm {
         }
         if let Some(l) = self.lambda_align {
             v.push_str(&format!(", lambda_align {l}"));
+        }
+        if self.detach_trunk {
+            v.push_str(", rounds detached from the trunk");
         }
         if self.rl.is_some() {
             v.push_str(" + CRG-PRL");
@@ -361,10 +369,11 @@ impl StudyConfig {
                     && src.refine_memory == a.refine_memory
                     && src.future_control == a.future_control
                     && src.out_init() == a.out_init()
-                    && src.lambda_align == a.lambda_align;
+                    && src.lambda_align == a.lambda_align
+                    && src.detach_trunk == a.detach_trunk;
                 if !same {
                     anyhow::bail!(
-                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control / refine_out_init / lambda_align differ from that arm's",
+                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control / refine_out_init / lambda_align / detach_trunk differ from that arm's",
                         a.name,
                         src.name
                     );
@@ -398,6 +407,7 @@ mod tests {
             {"name": "k4_h20", "k": 4, "horizon": 20},
             {"name": "k4_outdef", "k": 4, "refine_out_init": "default"},
             {"name": "k4_noalign", "k": 4, "lambda_align": 0.0},
+            {"name": "k4_detach", "k": 4, "detach_trunk": true},
             {"name": "k4_eval0", "k": 4, "from": "k4_s0", "eval_k": 0},
             {"name": "k4_rl", "k": 4, "from": "k4_s0", "rl": {"scorer": "learned:r", "steps": 10}}
         ]))?;
@@ -410,6 +420,9 @@ mod tests {
         assert!(!s.arm("k4_outdef").unwrap().is_method());
         assert_eq!(v("k4_noalign"), "K=4, lambda_align 0");
         assert!(!s.arm("k4_noalign").unwrap().is_method());
+        assert_eq!(v("k4_detach"), "K=4, rounds detached from the trunk");
+        assert!(!s.arm("k4_detach").unwrap().is_method());
+        assert!(s.arm("k4_s0").unwrap().is_method());
         let r = |n: &str| s.reference(s.arm(n).unwrap(), 8).map(|a| a.name.clone());
         assert_eq!(r("k4_s1").as_deref(), Some("k0_s1"));
         assert_eq!(r("k4_zeros").as_deref(), Some("k0_s0"));

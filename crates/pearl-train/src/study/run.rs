@@ -211,6 +211,9 @@ fn train_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     if checkpoint_step(&paths.sft) > 0 {
         opt("--resume", Some(paths.sft.display().to_string()));
     }
+    if arm.detach_trunk {
+        a.push("--detach-trunk".into());
+    }
     a
 }
 
@@ -611,7 +614,7 @@ mod tests {
             "arms": [
                 {"name": "a", "k": 4},
                 {"name": "b", "k": 4, "refine_out_init": "default", "refine_memory": "future_and_visual",
-                 "lambda_align": 0.0}
+                 "lambda_align": 0.0, "detach_trunk": true}
             ]
         }))?;
         study.validate()?;
@@ -628,6 +631,8 @@ mod tests {
         assert!(args("b").contains("--refine-memory future_and_visual"));
         assert!(args("b").contains("--lambda-align 0"), "{}", args("b"));
         assert!(!args("a").contains("--lambda-align"));
+        assert!(args("b").contains("--detach-trunk"), "{}", args("b"));
+        assert!(!args("a").contains("--detach-trunk"));
         Ok(())
     }
 }
