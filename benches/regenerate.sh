@@ -57,7 +57,8 @@ if command -v perf > /dev/null; then
     echo "# Profile: top functions by self time (small preset, 1 thread)"
     echo
     echo "\`bash benches/regenerate.sh\` (\`perf record\`, $day). \`[k]\` is the kernel (page clearing"
-    echo "is page faults on fresh memory); \`gemm_*\` the matrix products."
+    echo "is page faults on fresh memory: model set-up, as \`perf stat\` counts as many for 2 timed"
+    echo "steps as for 6); \`gemm_*\` the matrix products."
     echo
     echo "## Query, K = 4, batch 1 (\`pearl bench --k 4 --batch 1 --iters 30\`)"
     echo

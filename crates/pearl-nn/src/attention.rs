@@ -38,11 +38,7 @@ fn inference_attention(
     mask: Option<&Tensor>,
     scale: f64,
 ) -> Result<Tensor> {
-    let q = (q.contiguous()? * scale)?;
-    let mut att = q.matmul(&k.contiguous()?.transpose(2, 3)?.contiguous()?)?;
-    if let Some(m) = mask {
-        att = att.broadcast_add(&m.to_dtype(att.dtype())?)?;
-    }
+    let att = crate::fused::attention::attention_scores(q, k, mask, scale)?;
     candle_nn::ops::softmax_last_dim(&att)?.matmul(&v.contiguous()?)
 }
 

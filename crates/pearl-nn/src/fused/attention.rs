@@ -51,12 +51,24 @@ pub fn attention_composite(
     mask: Option<&Tensor>,
     scale: f64,
 ) -> Result<Tensor> {
-    let q = (q.contiguous()? * scale)?;
-    let mut att = q.matmul(&k.contiguous()?.transpose(2, 3)?.contiguous()?)?;
-    if let Some(m) = mask {
-        att = att.broadcast_add(&m.to_dtype(att.dtype())?)?;
-    }
+    let att = attention_scores(q, k, mask, scale)?;
     candle_nn::ops::softmax(&att, D::Minus1)?.matmul(&v.contiguous()?)
+}
+
+/// The masked scores `Q K^T * scale + mask` (B, H, Tq, Tk) from candle ops: what the composite
+/// and candle's inference path (`crate::attention`) take the softmax of.
+pub fn attention_scores(
+    q: &Tensor,
+    k: &Tensor,
+    mask: Option<&Tensor>,
+    scale: f64,
+) -> Result<Tensor> {
+    let q = (q.contiguous()? * scale)?;
+    let att = q.matmul(&k.contiguous()?.transpose(2, 3)?.contiguous()?)?;
+    match mask {
+        Some(m) => att.broadcast_add(&m.to_dtype(att.dtype())?),
+        None => Ok(att),
+    }
 }
 
 /// The fused op for these inputs, or `None` where the composite must be used.

@@ -7,11 +7,10 @@
 //! its backward. A rotation's gradient is the inverse rotation, `dx = rope(dy, cos, -sin)`: one
 //! pass each way. The tables are constants of the positions: they get no gradient.
 
-use candle_core::{CustomOp3, Result, Tensor, D};
+use candle_core::{bail, CustomOp3, Result, Tensor, D};
 
 use super::kernel::{fused3, kernel_op, Args, Kernel, Out};
 use super::{for_rows, supported, Real};
-use candle_core::bail;
 
 /// RoPE of `x` (B, H, T, Dh) with tables `cos`, `sin` (B or 1, T, Dh / 2); fused on the CPU for
 /// f32/f64, [`rope_composite`] otherwise.
