@@ -5,7 +5,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 use pearl_nn::activation::Activation;
-use pearl_nn::adaln::{gated, modulate, AdaLnModulation};
+use pearl_nn::adaln::{gated_residual, modulate, AdaLnModulation};
 use pearl_nn::attention::MultiHeadAttention;
 use pearl_nn::mlp::Mlp;
 use pearl_nn::norm::LayerNorm;
@@ -64,14 +64,14 @@ impl AdaLnBlock {
     ) -> Result<Tensor> {
         let m = self.modulation.forward(cond)?;
         let h = modulate(&self.norm.forward_t(x, train)?, &m[0], &m[1])?;
-        let x = (x + gated(&self.self_attn.forward_t(&h, None, None, train)?, &m[2])?)?;
+        let x = gated_residual(x, &self.self_attn.forward_t(&h, None, None, train)?, &m[2])?;
         let h = modulate(&self.norm.forward_t(&x, train)?, &m[3], &m[4])?;
-        let x = (&x
-            + gated(
-                &self.cross_attn.forward_t(&h, Some(memory), None, train)?,
-                &m[5],
-            )?)?;
+        let x = gated_residual(
+            &x,
+            &self.cross_attn.forward_t(&h, Some(memory), None, train)?,
+            &m[5],
+        )?;
         let h = modulate(&self.norm.forward_t(&x, train)?, &m[6], &m[7])?;
-        &x + gated(&self.mlp.forward(&h)?, &m[8])?
+        gated_residual(&x, &self.mlp.forward(&h)?, &m[8])
     }
 }

@@ -5,7 +5,7 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
-use pearl_nn::adaln::{gated, modulate, AdaLnModulation};
+use pearl_nn::adaln::{gated_residual, modulate, AdaLnModulation};
 use pearl_nn::attention::{merge_heads, scaled_dot_product};
 use pearl_nn::linear::Linear;
 use pearl_nn::norm::LayerNorm;
@@ -116,12 +116,12 @@ impl AdaLnBlock {
     fn forward(&self, x: &Tensor, cond: &Tensor, train: bool) -> Result<Tensor> {
         let m = self.ada.forward(cond)?;
         let h = modulate(&self.norm.forward_t(x, train)?, &m[0], &m[1])?;
-        let x = (x + gated(&self.attn.forward(&h, train)?, &m[2])?)?;
+        let x = gated_residual(x, &self.attn.forward(&h, train)?, &m[2])?;
         let h = modulate(&self.norm.forward_t(&x, train)?, &m[3], &m[4])?;
         let h = self
             .fc2
             .forward(&pearl_nn::fused::gelu_erf(&self.fc1.forward(&h)?)?)?;
-        &x + gated(&h, &m[5])?
+        gated_residual(&x, &h, &m[5])
     }
 }
 
