@@ -35,25 +35,22 @@ if [ ! -f "$WM_DATA/record_report.json" ]; then
   "$SIM" record-libero --suite libero_90 --tasks "$WM_TASKS" --episodes "$WM_EPISODES" --seed 1 --image-size 64 \
     --max-steps 200 --action-noise 0.05 --keep-failures --out "$WM_DATA" --resume
 fi
-if [ ! -f "$OUT/world_model/wm/checkpoint/world_model.safetensors" ]; then
+if [ ! -f "$OUT/world_model/wm_eval/wm_eval.json" ]; then  # the world model's last step
   PEARL="$PEARL" OUT="$OUT/world_model" DATA="$DATA" WM_DATA="$WM_DATA" STEPS_SCALE="$S" \
     bash scripts/train_world_model.sh
 fi
 WM="$OUT/world_model/wm"
+source scripts/stage.sh
+SFT_N=$((${SFT_STEPS:-4000} * S))
 for K in 4 0; do
   RUN="$OUT/sft_k$K"
-  if [ ! -f "$RUN/checkpoint/model.safetensors" ] || [ ! -f "$RUN/done" ]; then
-    RESUME=()
-    [ -f "$RUN/checkpoint/model.safetensors" ] && RESUME=(--resume "$RUN")
-    "$PEARL" train --preset small --dataset "$DATA" --steps $((${SFT_STEPS:-4000} * S)) --batch-size 8 --lr 5e-4 \
-      --warmup 50 --mse-warmup 100 --val-every 100 --ckpt-every 100 --k "$K" --seed 0 --out "$RUN" \
-      --world-model "$WM" "${RESUME[@]}"
-    touch "$RUN/done"
-    "$PEARL" plot "$RUN" > /dev/null
-  fi
+  train_stage "$RUN" "$SFT_N" "$PEARL" train --preset small --dataset "$DATA" --steps $((SFT_N)) --batch-size 8 \
+    --lr 5e-4 --warmup 50 --mse-warmup 100 --val-every 100 --ckpt-every 100 --k $((K)) --seed 0 --out "$RUN" \
+    --world-model "$WM"
+  "$PEARL" plot "$RUN" > /dev/null
   if [ ! -f "$RUN/eval/eval_libero.json" ]; then
     "$PEARL" eval --checkpoint "$RUN" --sim libero --suite libero_object --tasks 0,1,2,3,4,5,6,7,8,9 \
-      --episodes "$TRIALS" --out "$RUN/eval" --port 0 --video-dir "$RUN/eval/videos"
+      --episodes $((TRIALS)) --out "$RUN/eval" --port 0 --video-dir "$RUN/eval/videos"
   fi
 done
 echo "results: $OUT/sft_k{4,0}/eval/; world model: $OUT/world_model/wm_eval/"

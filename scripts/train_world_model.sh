@@ -29,8 +29,13 @@ print(','.join(sorted(set(metaworld.MT50(seed=0).train_classes) - policy)))")
   .venv/bin/pearl-sim record-metaworld --tasks "$OTHER" --episodes 8 --seed 0 --image-size 64 \
     --action-noise 0.1 --max-attempts-factor 3 --out "$WM_DATA"
 fi
-"$PEARL" train-vae --preset small --dataset "$DATA" --dataset "$WM_DATA" --steps $((${VAE_STEPS:-700} * S)) \
-  --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --augment --out "$OUT/vae"
-"$PEARL" train-wm --preset small --dataset "$DATA" --dataset "$WM_DATA" --steps $((${WM_STEPS:-4000} * S)) \
-  --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --augment --out "$OUT/wm" --vae "$OUT/vae"
+# A stopped run resumes: finished stages are skipped, an interrupted one continues (scripts/stage.sh).
+source scripts/stage.sh
+VAE_N=$((${VAE_STEPS:-700} * S))
+WM_N=$((${WM_STEPS:-4000} * S))
+train_stage "$OUT/vae" "$VAE_N" "$PEARL" train-vae --preset small --dataset "$DATA" --dataset "$WM_DATA" \
+  --steps $((VAE_N)) --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --augment --out "$OUT/vae"
+train_stage "$OUT/wm" "$WM_N" "$PEARL" train-wm --preset small --dataset "$DATA" --dataset "$WM_DATA" \
+  --steps $((WM_N)) --batch-size 8 --lr 1e-3 --warmup 50 --val-every 100 --ckpt-every 100 --augment --out "$OUT/wm" \
+  --vae "$OUT/vae"
 "$PEARL" wm-eval --world-model "$OUT/wm" --dataset "$DATA" --out "$OUT/wm_eval"

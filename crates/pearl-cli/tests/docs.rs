@@ -107,6 +107,11 @@ fn script_commands(rel: &str) -> Vec<String> {
     shell_commands(&read(rel))
         .into_iter()
         .filter_map(|c| {
+            // `"$PEARL" ...`, or scripts/stage.sh's `train_stage DIR STEPS "$PEARL" ...`.
+            let c = match c.strip_prefix("train_stage ") {
+                Some(rest) => rest.splitn(3, ' ').nth(2)?,
+                None => c.as_str(),
+            };
             c.strip_prefix("\"$PEARL\" ")
                 .map(|r| format!("pearl {}", substitute_vars(r)))
         })
@@ -159,7 +164,11 @@ fn readme_commands_parse() {
 
 #[test]
 fn script_commands_parse() {
-    for script in ["scripts/quickstart.sh", "scripts/train_world_model.sh"] {
+    for script in [
+        "scripts/quickstart.sh",
+        "scripts/train_world_model.sh",
+        "scripts/libero.sh",
+    ] {
         let cmds = script_commands(script);
         assert!(!cmds.is_empty(), "{script} runs no `\"$PEARL\"` command");
         for c in &cmds {
