@@ -20,6 +20,9 @@ use crate::checkpoint_io::write_bytes_atomic;
 /// File name of the metrics log inside a run directory.
 pub const METRICS_FILE: &str = "metrics.jsonl";
 
+/// The record key of the training time since step 0 (seconds).
+pub const ELAPSED: &str = "elapsed_s";
+
 /// One logged record: the optimizer step and named scalar values.
 #[derive(Clone, Debug, PartialEq, Default)]
 pub struct MetricRecord {
@@ -158,6 +161,7 @@ pub struct MetricsWriter {
     path: PathBuf,
     file: File,
     last_step: Option<u64>,
+    elapsed_s: f64,
 }
 
 impl MetricsWriter {
@@ -172,6 +176,7 @@ impl MetricsWriter {
             path,
             file,
             last_step: None,
+            elapsed_s: 0.0,
         })
     }
 
@@ -204,11 +209,22 @@ impl MetricsWriter {
             path,
             file,
             last_step: kept.iter().map(|r| r.step).max(),
+            elapsed_s: kept
+                .iter()
+                .filter_map(|r| r.values.get(ELAPSED).copied())
+                .fold(0.0, f64::max),
         })
     }
 
     pub fn path(&self) -> &Path {
         &self.path
+    }
+
+    /// Training seconds the kept records had reached when the log was resumed (0 for a new log):
+    /// a resumed run adds its own time to it, so `elapsed_s` counts every segment (not the steps
+    /// after the checkpoint that the stop threw away).
+    pub fn resumed_elapsed_s(&self) -> f64 {
+        self.elapsed_s
     }
 
     /// Largest step written so far (including records kept on resume).
@@ -310,6 +326,22 @@ mod tests {
         let other = dir.path().join("fresh");
         let w = MetricsWriter::resume(&other, 5)?;
         assert_eq!(w.last_step(), None);
+        Ok(())
+    }
+
+    #[test]
+    fn resumed_log_continues_the_training_time() -> Result<()> {
+        let dir = tempfile::tempdir()?;
+        assert_eq!(MetricsWriter::create(dir.path())?.resumed_elapsed_s(), 0.0);
+        let mut w = MetricsWriter::create(dir.path())?;
+        for (step, t) in [(10, 4.0), (20, 9.0), (30, 15.0)] {
+            w.log(step, &[("loss", 1.0), (ELAPSED, t)])?;
+        }
+        w.log(20, &[("val_loss", 0.5)])?;
+        drop(w);
+        // The checkpoint was at step 20: the time of step 30 was thrown away with its step.
+        let w = MetricsWriter::resume(dir.path(), 20)?;
+        assert_eq!(w.resumed_elapsed_s(), 9.0);
         Ok(())
     }
 

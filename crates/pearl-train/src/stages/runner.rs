@@ -471,6 +471,7 @@ where
         hashes: BTreeMap::new(),
     };
     let t0 = std::time::Instant::now();
+    let elapsed0 = metrics.resumed_elapsed_s();
     for step in start..args.steps {
         let batch = loader
             .next()
@@ -494,7 +495,10 @@ where
             row.push(("grad_norm".into(), gnorm));
             row.extend(terms);
             row.push(("samples_per_s".into(), bar.samples_per_sec()));
-            row.push(("elapsed_s".into(), t0.elapsed().as_secs_f64()));
+            row.push((
+                crate::metrics::ELAPSED.into(),
+                elapsed0 + t0.elapsed().as_secs_f64(),
+            ));
             if !val.is_empty() && (done % args.val_every == 0 || done == args.steps) {
                 let mut tot = 0.0;
                 for (i, b) in val.iter().enumerate() {
