@@ -217,9 +217,7 @@ impl PearlPolicy {
         input: &PolicyInput,
         rng: &mut Rng,
     ) -> Result<crate::refine::diagnostics::PlanSensitivity> {
-        let (z_vis, z_tilde0) = self.encode(input, false)?;
-        let eps = rng.randn(z_tilde0.shape(), z_tilde0.dtype(), z_tilde0.device())?;
-        let z_0 = self.refine.schedule.init_plan(&z_tilde0, &eps)?;
+        let (z_vis, _, z_0) = self.noisy_plan(input, rng)?;
         let b = z_vis.dim(0)?;
         let noise = self.rollout_noise(b, rng, z_vis.dtype())?;
         crate::refine::diagnostics::plan_sensitivity(
@@ -231,6 +229,40 @@ impl PearlPolicy {
             &crate::refine::diagnostics::cyclic_donors(b),
             &noise,
         )
+    }
+
+    /// Edit spread of `k` rounds (`refine::diagnostics`): the plan refined twice from the same
+    /// `z_0` (with its plan noise) under two rollout templates, no gradient.
+    pub fn edit_spread(
+        &self,
+        input: &PolicyInput,
+        k: usize,
+        rng: &mut Rng,
+    ) -> Result<crate::refine::diagnostics::EditSpread> {
+        let (z_vis, z_tilde0, z_0) = self.noisy_plan(input, rng)?;
+        let b = z_vis.dim(0)?;
+        let mut refine = |noise: &RolloutNoise| {
+            self.refine.run(
+                self.world_model.as_ref(),
+                &z_vis,
+                &z_tilde0,
+                &z_0,
+                k,
+                Some(noise),
+                false,
+            )
+        };
+        let a = refine(&self.rollout_noise(b, rng, z_vis.dtype())?)?;
+        let c = refine(&self.rollout_noise(b, rng, z_vis.dtype())?)?;
+        crate::refine::diagnostics::edit_spread(&z_0, &a, &c)
+    }
+
+    /// `(z_vis, z~_0, z_0)` of an inference forward: `z_0` carries the plan noise (App. A).
+    fn noisy_plan(&self, input: &PolicyInput, rng: &mut Rng) -> Result<(Tensor, Tensor, Tensor)> {
+        let (z_vis, z_tilde0) = self.encode(input, false)?;
+        let eps = rng.randn(z_tilde0.shape(), z_tilde0.dtype(), z_tilde0.device())?;
+        let z_0 = self.refine.schedule.init_plan(&z_tilde0, &eps)?;
+        Ok((z_vis, z_tilde0, z_0))
     }
 
     /// A rollout-noise template for `batch` rows.

@@ -144,3 +144,32 @@ fn controls_change_the_actions_and_nothing_before_the_future() -> anyhow::Result
     }
     Ok(())
 }
+
+/// The edit spread (`refine::diagnostics::EditSpread`): with a non-zero RefineNet output the
+/// rounds edit the plan; reading the imagined future, the edit changes with the rollout template;
+/// reading zeros, it does not change at all.
+#[test]
+fn edit_spread_separates_template_noise_from_the_edit() -> anyhow::Result<()> {
+    let spread = |control: FutureControl| -> anyhow::Result<_> {
+        let (mut cfg, _) = policy(control)?;
+        cfg.refine.zero_out_proj = false;
+        let store = ParamStore::new(0, trainable_sft);
+        let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+        let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
+        Ok(p.edit_spread(&x, 2, &mut Rng::new(3))?)
+    };
+    let imagined = spread(FutureControl::Imagined)?;
+    assert!(imagined.edit_rms > 1e-3, "{imagined:?}");
+    assert!(imagined.template_rms > 1e-6, "{imagined:?}");
+    assert!(imagined.noise_ratio > 0.0 && imagined.noise_ratio < 1.5);
+    let zeros = spread(FutureControl::Zeros)?;
+    assert!(zeros.edit_rms > 1e-3, "{zeros:?}");
+    assert_eq!(zeros.template_rms, 0.0);
+    assert_eq!(zeros.noise_ratio, 0.0);
+    // Without rounds there is no edit.
+    let (cfg, p) = policy(FutureControl::Imagined)?;
+    let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
+    let none = p.edit_spread(&x, 0, &mut Rng::new(3))?;
+    assert_eq!((none.edit_rms, none.noise_ratio), (0.0, 0.0));
+    Ok(())
+}

@@ -66,6 +66,12 @@ pub struct WmEvalReport {
     pub plan_sensitivity: Option<f64>,
     pub plan_swap_rms: Option<f64>,
     pub anchor_swap_rms: Option<f64>,
+    /// `--policy` at its K > 0: RMS of the rounds' edit `z_K - z_0`, RMS change of `z_K` with
+    /// another rollout template, and their ratio over sqrt 2 (the edit's share of template noise;
+    /// `pearl_model::refine::diagnostics::EditSpread`).
+    pub edit_rms: Option<f64>,
+    pub edit_template_rms: Option<f64>,
+    pub edit_noise_ratio: Option<f64>,
 }
 
 /// Held-out frames, their real and imagined futures (for the figure).
@@ -154,6 +160,7 @@ pub fn evaluate(
     let mut tasks = vec![];
     let mut episodes = vec![];
     let mut ps = (0.0, 0.0, 0usize);
+    let mut edit = (0.0, 0.0, 0usize);
     let mut bar = crate::progress::TrainProgress::new(picked.len() as u64, 0);
     let mut done = 0u64;
     for (bi, chunk) in picked.chunks(cfg.batch_size.max(2)).enumerate() {
@@ -192,6 +199,15 @@ pub fn evaluate(
             ps.0 += s.plan_swap_rms * bsz as f64;
             ps.1 += s.anchor_swap_rms * bsz as f64;
             ps.2 += bsz;
+            let k = p.config().refine.k;
+            if k > 0 {
+                // Its own stream, so the other figures keep their draws.
+                let mut er = Rng::derive(cfg.seed, &format!("wm-eval/edit/{bi}"));
+                let e = p.edit_spread(&input, k, &mut er)?;
+                edit.0 += e.edit_rms.powi(2) * bsz as f64;
+                edit.1 += e.template_rms.powi(2) * bsz as f64;
+                edit.2 += bsz;
+            }
         }
         real_all.push(b.future.to_dtype(DType::F32)?);
         imagined_all.push(imagined.to_dtype(DType::F32)?);
@@ -253,6 +269,10 @@ pub fn evaluate(
         plan_sensitivity: (ps.2 > 0).then(|| ps.0 / ps.1.max(1e-12)),
         plan_swap_rms: (ps.2 > 0).then(|| ps.0 / ps.2 as f64),
         anchor_swap_rms: (ps.2 > 0).then(|| ps.1 / ps.2 as f64),
+        edit_rms: (edit.2 > 0).then(|| (edit.0 / edit.2 as f64).sqrt()),
+        edit_template_rms: (edit.2 > 0).then(|| (edit.1 / edit.2 as f64).sqrt()),
+        edit_noise_ratio: (edit.2 > 0 && edit.0 > 0.0)
+            .then(|| (edit.1 / edit.0).sqrt() / std::f64::consts::SQRT_2),
     };
     Ok((report, WmEvalFrames { real, imagined }))
 }

@@ -77,6 +77,13 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
         if let Some(p) = report.plan_sensitivity {
             println!("plan sensitivity {p:.4}");
         }
+        if let (Some(e), Some(t), Some(r)) = (
+            report.edit_rms,
+            report.edit_template_rms,
+            report.edit_noise_ratio,
+        ) {
+            println!("rounds' edit: RMS {e:.4}, change with another rollout template {t:.4} (noise share {r:.3})");
+        }
     }
     Ok(())
 }

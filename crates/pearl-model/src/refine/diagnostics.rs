@@ -8,6 +8,10 @@
 //!   the query comes from another sample (anchor kept), divided by the change when the anchor
 //!   (the observation's part) comes from another sample (plan kept). Zero means the world model
 //!   ignores the plan; the rollout template eps_o is the same in all three calls.
+//! - edit spread: how much of the rounds' total edit `z_K - z_0` (Eq. (5) summed over k) changes
+//!   when only the rollout template changes. The world model's rollout is stochastic (its DDIM
+//!   start noise), so the part of the edit that follows the template is noise the action head
+//!   sees in training; the rest is a function of the observation and the plan.
 
 use candle_core::{DType, Result, Tensor};
 use pearl_world_model::{LatentWorldModel, RolloutNoise};
@@ -96,6 +100,38 @@ pub fn plan_sensitivity(
         plan_swap_rms,
         anchor_swap_rms,
         ratio: plan_swap_rms / anchor_swap_rms.max(1e-12),
+    })
+}
+
+/// The rounds' edit of the plan under two rollout templates (see the module docs).
+#[derive(Clone, Debug, PartialEq, serde::Serialize)]
+pub struct EditSpread {
+    /// RMS of `z_K - z_0` with the first template.
+    pub edit_rms: f64,
+    /// RMS of `z_K(template a) - z_K(template b)`, both from the same `z_0`.
+    pub template_rms: f64,
+    /// `template_rms / (sqrt(2) edit_rms)`: for an edit `d + n` whose noise part `n` is drawn
+    /// independently per template, `RMS(n) / RMS(d + n)`: 0 when the edit does not depend on
+    /// the template, ~1 when it is all template noise (0 when there is no edit).
+    pub noise_ratio: f64,
+}
+
+/// [`EditSpread`] of two refinements `a`, `b` of the same `z_0` with different templates.
+pub fn edit_spread(z_0: &Tensor, a: &RefineTrace, b: &RefineTrace) -> Result<EditSpread> {
+    let rms = |x: Tensor| -> Result<f64> {
+        Ok(scalar(&x.to_dtype(DType::F32)?.sqr()?.mean_all()?)?.sqrt())
+    };
+    let edit_rms = rms((&a.z_final - z_0)?.detach())?;
+    let template_rms = rms((&a.z_final - &b.z_final)?.detach())?;
+    let noise_ratio = if edit_rms > 0.0 {
+        template_rms / (std::f64::consts::SQRT_2 * edit_rms)
+    } else {
+        0.0
+    };
+    Ok(EditSpread {
+        edit_rms,
+        template_rms,
+        noise_ratio,
     })
 }
 

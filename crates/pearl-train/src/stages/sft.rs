@@ -368,8 +368,8 @@ impl Stage for SftStage {
         let (l, _) = self.objective(b, u64::MAX, rng, false)?;
         Ok(l.mse.to_dtype(DType::F64)?.to_scalar::<f64>()?)
     }
-    /// `plan_sensitivity` of round 0 on the first held-out batch (K > 0 only): see
-    /// `pearl_model::refine::diagnostics`.
+    /// `plan_sensitivity` of round 0 and the edit spread of the K rounds on the first held-out
+    /// batch (K > 0 only): see `pearl_model::refine::diagnostics`.
     fn val_diagnostics(
         &self,
         batches: &[BatchTensors],
@@ -382,10 +382,16 @@ impl Stage for SftStage {
             return Ok(vec![]);
         }
         let ps = self.plan_sensitivity(b, rng)?;
+        let es = self
+            .policy
+            .edit_spread(&self.input(b)?, self.cfg.refine.k, rng)?;
         Ok(vec![
             ("plan_sensitivity".into(), ps.ratio),
             ("plan_swap_rms".into(), ps.plan_swap_rms),
             ("anchor_swap_rms".into(), ps.anchor_swap_rms),
+            ("edit_rms".into(), es.edit_rms),
+            ("edit_template_rms".into(), es.template_rms),
+            ("edit_noise_ratio".into(), es.noise_ratio),
         ])
     }
     fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()> {
