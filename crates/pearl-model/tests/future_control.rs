@@ -162,14 +162,21 @@ fn edit_spread_separates_template_noise_from_the_edit() -> anyhow::Result<()> {
     assert!(imagined.edit_rms > 1e-3, "{imagined:?}");
     assert!(imagined.template_rms > 1e-6, "{imagined:?}");
     assert!(imagined.noise_ratio > 0.0 && imagined.noise_ratio < 1.5);
+    // The template moves the imagined future and, through the FutureEncoder, the summary.
+    assert!(imagined.future_template_rms > 1e-4, "{imagined:?}");
+    assert!(imagined.summary_template_rms > 1e-6, "{imagined:?}");
+    assert!(imagined.summary_rms > imagined.summary_template_rms);
     let zeros = spread(FutureControl::Zeros)?;
     assert!(zeros.edit_rms > 1e-3, "{zeros:?}");
     assert_eq!(zeros.template_rms, 0.0);
     assert_eq!(zeros.noise_ratio, 0.0);
+    assert_eq!(zeros.future_template_rms, 0.0);
+    assert_eq!(zeros.summary_template_rms, 0.0);
     // Without rounds there is no edit.
     let (cfg, p) = policy(FutureControl::Imagined)?;
     let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
     let none = p.edit_spread(&x, 0, &mut Rng::new(3))?;
     assert_eq!((none.edit_rms, none.noise_ratio), (0.0, 0.0));
+    assert_eq!((none.future_template_rms, none.summary_rms), (0.0, 0.0));
     Ok(())
 }

@@ -72,6 +72,11 @@ pub struct WmEvalReport {
     pub edit_rms: Option<f64>,
     pub edit_template_rms: Option<f64>,
     pub edit_noise_ratio: Option<f64>,
+    /// The same template change at round 0: RMS change of the imagined latent, of the
+    /// FutureEncoder's summary tokens, and the summary tokens' RMS.
+    pub future_template_rms: Option<f64>,
+    pub summary_template_rms: Option<f64>,
+    pub summary_rms: Option<f64>,
 }
 
 /// Held-out frames, their real and imagined futures (for the figure).
@@ -161,6 +166,7 @@ pub fn evaluate(
     let mut episodes = vec![];
     let mut ps = (0.0, 0.0, 0usize);
     let mut edit = (0.0, 0.0, 0usize);
+    let mut chain = [0.0f64; 3];
     let mut bar = crate::progress::TrainProgress::new(picked.len() as u64, 0);
     let mut done = 0u64;
     for (bi, chunk) in picked.chunks(cfg.batch_size.max(2)).enumerate() {
@@ -207,6 +213,13 @@ pub fn evaluate(
                 edit.0 += e.edit_rms.powi(2) * bsz as f64;
                 edit.1 += e.template_rms.powi(2) * bsz as f64;
                 edit.2 += bsz;
+                for (acc, v) in chain.iter_mut().zip([
+                    e.future_template_rms,
+                    e.summary_template_rms,
+                    e.summary_rms,
+                ]) {
+                    *acc += v.powi(2) * bsz as f64;
+                }
             }
         }
         real_all.push(b.future.to_dtype(DType::F32)?);
@@ -273,6 +286,9 @@ pub fn evaluate(
         edit_template_rms: (edit.2 > 0).then(|| (edit.1 / edit.2 as f64).sqrt()),
         edit_noise_ratio: (edit.2 > 0 && edit.0 > 0.0)
             .then(|| (edit.1 / edit.0).sqrt() / std::f64::consts::SQRT_2),
+        future_template_rms: (edit.2 > 0).then(|| (chain[0] / edit.2 as f64).sqrt()),
+        summary_template_rms: (edit.2 > 0).then(|| (chain[1] / edit.2 as f64).sqrt()),
+        summary_rms: (edit.2 > 0).then(|| (chain[2] / edit.2 as f64).sqrt()),
     };
     Ok((report, WmEvalFrames { real, imagined }))
 }

@@ -82,7 +82,14 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
             report.edit_template_rms,
             report.edit_noise_ratio,
         ) {
-            println!("rounds' edit: RMS {e:.4}, change with another rollout template {t:.4} (noise share {r:.3})");
+            println!("rounds' edit: RMS {e:.4}, change with another rollout template {t:.6} (noise share {r:.4})");
+        }
+        if let (Some(f), Some(st), Some(s)) = (
+            report.future_template_rms,
+            report.summary_template_rms,
+            report.summary_rms,
+        ) {
+            println!("another rollout template at round 0 moves the imagined latent by {f:.4} (RMS), the future summary by {st:.6} (summary RMS {s:.4})");
         }
     }
     Ok(())

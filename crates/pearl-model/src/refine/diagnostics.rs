@@ -114,6 +114,12 @@ pub struct EditSpread {
     /// independently per template, `RMS(n) / RMS(d + n)`: 0 when the edit does not depend on
     /// the template, ~1 when it is all template noise (0 when there is no edit).
     pub noise_ratio: f64,
+    /// Where a template change dies out, round 0 (same query in both): RMS change of the
+    /// imagined latent `o_0`, and of the FutureEncoder's summary tokens `s_0`, with their RMS
+    /// (0 without rounds).
+    pub future_template_rms: f64,
+    pub summary_template_rms: f64,
+    pub summary_rms: f64,
 }
 
 /// [`EditSpread`] of two refinements `a`, `b` of the same `z_0` with different templates.
@@ -128,10 +134,19 @@ pub fn edit_spread(z_0: &Tensor, a: &RefineTrace, b: &RefineTrace) -> Result<Edi
     } else {
         0.0
     };
+    let (mut future_template_rms, mut summary_template_rms, mut summary_rms) = (0.0, 0.0, 0.0);
+    if let (Some(ra), Some(rb)) = (a.rounds.first(), b.rounds.first()) {
+        future_template_rms = rms((&ra.o - &rb.o)?.detach())?;
+        summary_template_rms = rms((&ra.s.tokens - &rb.s.tokens)?.detach())?;
+        summary_rms = rms(ra.s.tokens.detach())?;
+    }
     Ok(EditSpread {
         edit_rms,
         template_rms,
         noise_ratio,
+        future_template_rms,
+        summary_template_rms,
+        summary_rms,
     })
 }
 

@@ -392,6 +392,8 @@ impl Stage for SftStage {
             ("edit_rms".into(), es.edit_rms),
             ("edit_template_rms".into(), es.template_rms),
             ("edit_noise_ratio".into(), es.noise_ratio),
+            ("future_template_rms".into(), es.future_template_rms),
+            ("summary_template_rms".into(), es.summary_template_rms),
         ])
     }
     fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()> {
