@@ -265,9 +265,19 @@ impl PearlPolicy {
         Ok((z_vis, z_tilde0, z_0))
     }
 
-    /// A rollout-noise template for `batch` rows.
+    /// A rollout-noise template for `batch` rows: drawn from `rng`, or with
+    /// `RefineConfig::fixed_rollout_template` the one fixed template for every row (`rng` is not
+    /// drawn from).
     pub fn rollout_noise(&self, batch: usize, rng: &mut Rng, dtype: DType) -> Result<RolloutNoise> {
-        self.world_model.rollout_noise(batch, rng)?.to_dtype(dtype)
+        let noise = if self.cfg.refine.fixed_rollout_template {
+            let mut fixed = Rng::derive(0, "fixed-rollout-template");
+            self.world_model
+                .rollout_noise(1, &mut fixed)?
+                .repeat_rows(batch)?
+        } else {
+            self.world_model.rollout_noise(batch, rng)?
+        };
+        noise.to_dtype(dtype)
     }
 
     /// Teacher condition `q*_wm` (Sec. 3.4) from the frozen WM observation encoder on the

@@ -180,3 +180,37 @@ fn edit_spread_separates_template_noise_from_the_edit() -> anyhow::Result<()> {
     assert_eq!((none.future_template_rms, none.summary_rms), (0.0, 0.0));
     Ok(())
 }
+
+/// `RefineConfig::fixed_rollout_template`: every forward and row rolls out from the same noise,
+/// so the imagined future depends on the query alone; by default each forward draws its own.
+#[test]
+fn a_fixed_rollout_template_makes_the_future_deterministic() -> anyhow::Result<()> {
+    let imagine = |fixed: bool, seed: u64| -> anyhow::Result<Tensor> {
+        let (mut cfg, _) = policy(FutureControl::Imagined)?;
+        cfg.refine.fixed_rollout_template = fixed;
+        let store = ParamStore::new(0, trainable_sft);
+        let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+        let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
+        let opts = ForwardOptions {
+            k: 1,
+            train: false,
+            plan_noise: false,
+        };
+        Ok(p.forward(&x, opts, &mut Rng::new(seed))?.trace.rounds[0]
+            .o
+            .clone())
+    };
+    assert!(diff(&imagine(false, 7)?, &imagine(false, 8)?)? > 1e-4);
+    assert_eq!(diff(&imagine(true, 7)?, &imagine(true, 8)?)?, 0.0);
+    // The rows share the template: the same query would imagine the same future, and the two
+    // rows' (different) queries still imagine different ones.
+    let f = imagine(true, 7)?;
+    assert!(diff(&f.get(0)?, &f.get(1)?)? > 1e-6);
+    let mut v = serde_json::to_value(PearlConfig::small().refine)?;
+    v.as_object_mut()
+        .ok_or_else(|| anyhow::anyhow!("RefineConfig is not a JSON object"))?
+        .remove("fixed_rollout_template");
+    let cfg: pearl_model::refine::RefineConfig = serde_json::from_value(v)?;
+    assert!(!cfg.fixed_rollout_template);
+    Ok(())
+}

@@ -61,6 +61,26 @@ impl RolloutNoise {
         self.obs.dim(0)
     }
 
+    /// A template of one row repeated for `batch` rows (every row gets the same noise).
+    pub fn repeat_rows(&self, batch: usize) -> Result<Self> {
+        if self.batch()? != 1 {
+            candle_core::bail!(
+                "repeat_rows needs a one-row template, got {}",
+                self.batch()?
+            );
+        }
+        let rep = |t: &Tensor| -> Result<Tensor> {
+            let mut dims = vec![1; t.rank()];
+            dims[0] = batch;
+            t.repeat(dims)
+        };
+        Ok(Self {
+            action: rep(&self.action)?,
+            obs: rep(&self.obs)?,
+            action_t: self.action_t,
+        })
+    }
+
     pub fn to_dtype(&self, dtype: DType) -> Result<Self> {
         Ok(Self {
             action: self.action.to_dtype(dtype)?,

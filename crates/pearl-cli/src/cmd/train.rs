@@ -110,6 +110,10 @@ pub struct TrainArgs {
     /// loss reaches the trunk only along z_K's identity path (an ablation control).
     #[arg(long)]
     pub detach_trunk: bool,
+    /// Roll the world model out from one fixed noise template for every row and step, so the
+    /// imagined future is a deterministic function of the world query (an ablation control).
+    #[arg(long)]
+    pub fixed_rollout_template: bool,
     /// Patch size of both vision towers (small preset 8: an 8 x 8 grid per 64 px view; 4 gives
     /// 16 x 16). Must divide the towers' image size.
     #[arg(long)]
@@ -208,6 +212,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
         zero_out_proj: x.refine_out_init.as_deref().map(|v| v == "zeros"),
         lambda_align: x.lambda_align,
         detach_trunk: x.detach_trunk.then_some(true),
+        fixed_rollout_template: x.fixed_rollout_template.then_some(true),
         vision_patch: x.vision_patch,
         proprio_history: x.proprio_history,
     };

@@ -66,6 +66,14 @@ pub struct RefineConfig {
     /// does the gradient through the rounds cost the shared trunk? Off by default.
     #[serde(default)]
     pub detach_trunk: bool,
+    /// Every forward rolls the world model out from one fixed noise template, the same for every
+    /// row, step and query, so the imagined future is a deterministic function of the world
+    /// query. An ablation control (not in the paper, which draws a template per forward and keeps
+    /// it across the rounds, App. A): at the small scale another template moves the imagined
+    /// future about as much as another plan does, and RefineNet learns to ignore it. Off by
+    /// default.
+    #[serde(default)]
+    pub fixed_rollout_template: bool,
 }
 
 fn zero_out_proj_default() -> bool {
@@ -124,6 +132,7 @@ impl RefineConfig {
             future_control: FutureControl::Imagined,
             zero_out_proj: true,
             detach_trunk: false,
+            fixed_rollout_template: false,
         }
     }
 

@@ -46,6 +46,8 @@ pub struct SftOptions {
     pub zero_out_proj: Option<bool>,
     /// The rounds read the trunk through a stop-gradient (`RefineConfig::detach_trunk`).
     pub detach_trunk: Option<bool>,
+    /// One fixed rollout template (`RefineConfig::fixed_rollout_template`).
+    pub fixed_rollout_template: Option<bool>,
     /// Weight of the teacher-alignment loss (paper Tables 9 / 10: 1 on LIBERO, 8 on RoboCasa;
     /// 0 turns it off, an ablation).
     pub lambda_align: Option<f64>,
@@ -69,6 +71,7 @@ impl Default for SftOptions {
             future_control: None,
             zero_out_proj: None,
             detach_trunk: None,
+            fixed_rollout_template: None,
             lambda_align: None,
             vision_patch: None,
             proprio_history: None,
@@ -113,6 +116,9 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
     }
     if let Some(d) = o.detach_trunk {
         cfg.refine.detach_trunk = d;
+    }
+    if let Some(f) = o.fixed_rollout_template {
+        cfg.refine.fixed_rollout_template = f;
     }
     if let Some(l) = o.lambda_align {
         if !(l.is_finite() && l >= 0.0) {

@@ -87,6 +87,11 @@ pub struct Arm {
     /// the action gradient through the rounds cost the shared trunk?
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub detach_trunk: bool,
+    /// One fixed rollout template for every row and step (`pearl train
+    /// --fixed-rollout-template`): is the rollout's sampling noise what RefineNet learns to
+    /// ignore?
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub fixed_rollout_template: bool,
     /// Evaluate this other arm's checkpoint instead of training one (with `eval_k`).
     #[serde(default)]
     pub from: Option<String>,
@@ -136,6 +141,7 @@ impl Arm {
             && self.out_init() == "zeros"
             && self.lambda_align.is_none()
             && !self.detach_trunk
+            && !self.fixed_rollout_template
     }
 
     /// What the arm measures, seed left out: arms with the same variant pool across seeds.
@@ -161,6 +167,9 @@ impl Arm {
         }
         if self.detach_trunk {
             v.push_str(", rounds detached from the trunk");
+        }
+        if self.fixed_rollout_template {
+            v.push_str(", fixed rollout template");
         }
         if self.rl.is_some() {
             v.push_str(" + CRG-PRL");
@@ -370,10 +379,11 @@ impl StudyConfig {
                     && src.future_control == a.future_control
                     && src.out_init() == a.out_init()
                     && src.lambda_align == a.lambda_align
-                    && src.detach_trunk == a.detach_trunk;
+                    && src.detach_trunk == a.detach_trunk
+                    && src.fixed_rollout_template == a.fixed_rollout_template;
                 if !same {
                     anyhow::bail!(
-                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control / refine_out_init / lambda_align / detach_trunk differ from that arm's",
+                        "arm `{}`: from `{}` but its k / seed / horizon / refine_memory / future_control / refine_out_init / lambda_align / detach_trunk / fixed_rollout_template differ from that arm's",
                         a.name,
                         src.name
                     );
@@ -408,6 +418,7 @@ mod tests {
             {"name": "k4_outdef", "k": 4, "refine_out_init": "default"},
             {"name": "k4_noalign", "k": 4, "lambda_align": 0.0},
             {"name": "k4_detach", "k": 4, "detach_trunk": true},
+            {"name": "k4_fixed", "k": 4, "fixed_rollout_template": true},
             {"name": "k4_eval0", "k": 4, "from": "k4_s0", "eval_k": 0},
             {"name": "k4_rl", "k": 4, "from": "k4_s0", "rl": {"scorer": "learned:r", "steps": 10}}
         ]))?;
@@ -422,6 +433,8 @@ mod tests {
         assert!(!s.arm("k4_noalign").unwrap().is_method());
         assert_eq!(v("k4_detach"), "K=4, rounds detached from the trunk");
         assert!(!s.arm("k4_detach").unwrap().is_method());
+        assert_eq!(v("k4_fixed"), "K=4, fixed rollout template");
+        assert!(!s.arm("k4_fixed").unwrap().is_method());
         assert!(s.arm("k4_s0").unwrap().is_method());
         let r = |n: &str| s.reference(s.arm(n).unwrap(), 8).map(|a| a.name.clone());
         assert_eq!(r("k4_s1").as_deref(), Some("k0_s1"));

@@ -214,6 +214,9 @@ fn train_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     if arm.detach_trunk {
         a.push("--detach-trunk".into());
     }
+    if arm.fixed_rollout_template {
+        a.push("--fixed-rollout-template".into());
+    }
     a
 }
 
@@ -614,7 +617,7 @@ mod tests {
             "arms": [
                 {"name": "a", "k": 4},
                 {"name": "b", "k": 4, "refine_out_init": "default", "refine_memory": "future_and_visual",
-                 "lambda_align": 0.0, "detach_trunk": true}
+                 "lambda_align": 0.0, "detach_trunk": true, "fixed_rollout_template": true}
             ]
         }))?;
         study.validate()?;
@@ -633,6 +636,8 @@ mod tests {
         assert!(!args("a").contains("--lambda-align"));
         assert!(args("b").contains("--detach-trunk"), "{}", args("b"));
         assert!(!args("a").contains("--detach-trunk"));
+        assert!(args("b").contains("--fixed-rollout-template"));
+        assert!(!args("a").contains("--fixed-rollout-template"));
         Ok(())
     }
 }
