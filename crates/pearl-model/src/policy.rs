@@ -241,7 +241,7 @@ impl PearlPolicy {
     ) -> Result<crate::refine::diagnostics::EditSpread> {
         let (z_vis, z_tilde0, z_0) = self.noisy_plan(input, rng)?;
         let b = z_vis.dim(0)?;
-        let mut refine = |noise: &RolloutNoise| {
+        let refine = |noise: &RolloutNoise| {
             self.refine.run(
                 self.world_model.as_ref(),
                 &z_vis,
