@@ -232,7 +232,8 @@ impl PearlPolicy {
     }
 
     /// Edit spread of `k` rounds (`refine::diagnostics`): the plan refined twice from the same
-    /// `z_0` (with its plan noise) under two rollout templates, no gradient.
+    /// `z_0` (with its plan noise) under two rollout templates, and once with a zero future, no
+    /// gradient.
     pub fn edit_spread(
         &self,
         input: &PolicyInput,
@@ -241,8 +242,8 @@ impl PearlPolicy {
     ) -> Result<crate::refine::diagnostics::EditSpread> {
         let (z_vis, z_tilde0, z_0) = self.noisy_plan(input, rng)?;
         let b = z_vis.dim(0)?;
-        let refine = |noise: &RolloutNoise| {
-            self.refine.run(
+        let refine = |lp: &crate::refine::rollout::RefinementLoop, noise: &RolloutNoise| {
+            lp.run(
                 self.world_model.as_ref(),
                 &z_vis,
                 &z_tilde0,
@@ -252,9 +253,13 @@ impl PearlPolicy {
                 false,
             )
         };
-        let a = refine(&self.rollout_noise(b, rng, z_vis.dtype())?)?;
-        let c = refine(&self.rollout_noise(b, rng, z_vis.dtype())?)?;
-        crate::refine::diagnostics::edit_spread(&z_0, &a, &c)
+        let na = self.rollout_noise(b, rng, z_vis.dtype())?;
+        let a = refine(&self.refine, &na)?;
+        let c = refine(&self.refine, &self.rollout_noise(b, rng, z_vis.dtype())?)?;
+        let mut blind = self.refine.clone();
+        blind.future_control = crate::refine::FutureControl::Zeros;
+        let z = refine(&blind, &na)?;
+        crate::refine::diagnostics::edit_spread(&z_0, &a, &c, &z)
     }
 
     /// `(z_vis, z~_0, z_0)` of an inference forward: `z_0` carries the plan noise (App. A).

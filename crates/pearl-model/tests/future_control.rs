@@ -166,12 +166,14 @@ fn edit_spread_separates_template_noise_from_the_edit() -> anyhow::Result<()> {
     assert!(imagined.future_template_rms > 1e-4, "{imagined:?}");
     assert!(imagined.summary_template_rms > 1e-6, "{imagined:?}");
     assert!(imagined.summary_rms > imagined.summary_template_rms);
+    assert!(imagined.zero_future_rms > 1e-6 && imagined.future_share > 0.0);
     let zeros = spread(FutureControl::Zeros)?;
     assert!(zeros.edit_rms > 1e-3, "{zeros:?}");
     assert_eq!(zeros.template_rms, 0.0);
     assert_eq!(zeros.noise_ratio, 0.0);
     assert_eq!(zeros.future_template_rms, 0.0);
     assert_eq!(zeros.summary_template_rms, 0.0);
+    assert_eq!((zeros.zero_future_rms, zeros.future_share), (0.0, 0.0));
     // Without rounds there is no edit.
     let (cfg, p) = policy(FutureControl::Imagined)?;
     let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;

@@ -77,6 +77,9 @@ pub struct WmEvalReport {
     pub future_template_rms: Option<f64>,
     pub summary_template_rms: Option<f64>,
     pub summary_rms: Option<f64>,
+    /// RMS change of `z_K` with a zero future, over `edit_rms`: how much of the edit reads the
+    /// future at all.
+    pub edit_future_share: Option<f64>,
 }
 
 /// Held-out frames, their real and imagined futures (for the figure).
@@ -166,7 +169,7 @@ pub fn evaluate(
     let mut episodes = vec![];
     let mut ps = (0.0, 0.0, 0usize);
     let mut edit = (0.0, 0.0, 0usize);
-    let mut chain = [0.0f64; 3];
+    let mut chain = [0.0f64; 4];
     let mut bar = crate::progress::TrainProgress::new(picked.len() as u64, 0);
     let mut done = 0u64;
     for (bi, chunk) in picked.chunks(cfg.batch_size.max(2)).enumerate() {
@@ -217,6 +220,7 @@ pub fn evaluate(
                     e.future_template_rms,
                     e.summary_template_rms,
                     e.summary_rms,
+                    e.zero_future_rms,
                 ]) {
                     *acc += v.powi(2) * bsz as f64;
                 }
@@ -289,6 +293,7 @@ pub fn evaluate(
         future_template_rms: (edit.2 > 0).then(|| (chain[0] / edit.2 as f64).sqrt()),
         summary_template_rms: (edit.2 > 0).then(|| (chain[1] / edit.2 as f64).sqrt()),
         summary_rms: (edit.2 > 0).then(|| (chain[2] / edit.2 as f64).sqrt()),
+        edit_future_share: (edit.2 > 0 && edit.0 > 0.0).then(|| (chain[3] / edit.0).sqrt()),
     };
     Ok((report, WmEvalFrames { real, imagined }))
 }

@@ -91,6 +91,9 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
         ) {
             println!("another rollout template at round 0 moves the imagined latent by {f:.4} (RMS), the future summary by {st:.6} (summary RMS {s:.4})");
         }
+        if let Some(f) = report.edit_future_share {
+            println!("a zero future changes the rounds' edit by {f:.5} of its size");
+        }
     }
     Ok(())
 }

@@ -120,20 +120,30 @@ pub struct EditSpread {
     pub future_template_rms: f64,
     pub summary_template_rms: f64,
     pub summary_rms: f64,
+    /// RMS of `z_K - z_K(zero future)`: the part of the edit that reads the future at all (the
+    /// same refinement, template a, with the FutureEncoder given zeros, as
+    /// `FutureControl::Zeros`), and its share of `edit_rms`.
+    pub zero_future_rms: f64,
+    pub future_share: f64,
 }
 
-/// [`EditSpread`] of two refinements `a`, `b` of the same `z_0` with different templates.
-pub fn edit_spread(z_0: &Tensor, a: &RefineTrace, b: &RefineTrace) -> Result<EditSpread> {
+/// [`EditSpread`] of two refinements `a`, `b` of the same `z_0` with different templates, and
+/// `blind`, refinement `a` with a zero future.
+pub fn edit_spread(
+    z_0: &Tensor,
+    a: &RefineTrace,
+    b: &RefineTrace,
+    blind: &RefineTrace,
+) -> Result<EditSpread> {
     let rms = |x: Tensor| -> Result<f64> {
         Ok(scalar(&x.to_dtype(DType::F32)?.sqr()?.mean_all()?)?.sqrt())
     };
     let edit_rms = rms((&a.z_final - z_0)?.detach())?;
     let template_rms = rms((&a.z_final - &b.z_final)?.detach())?;
-    let noise_ratio = if edit_rms > 0.0 {
-        template_rms / (std::f64::consts::SQRT_2 * edit_rms)
-    } else {
-        0.0
-    };
+    let zero_future_rms = rms((&a.z_final - &blind.z_final)?.detach())?;
+    let share = |x: f64| if edit_rms > 0.0 { x / edit_rms } else { 0.0 };
+    let noise_ratio = share(template_rms) / std::f64::consts::SQRT_2;
+    let future_share = share(zero_future_rms);
     let (mut future_template_rms, mut summary_template_rms, mut summary_rms) = (0.0, 0.0, 0.0);
     if let (Some(ra), Some(rb)) = (a.rounds.first(), b.rounds.first()) {
         future_template_rms = rms((&ra.o - &rb.o)?.detach())?;
@@ -147,6 +157,8 @@ pub fn edit_spread(z_0: &Tensor, a: &RefineTrace, b: &RefineTrace) -> Result<Edi
         future_template_rms,
         summary_template_rms,
         summary_rms,
+        zero_future_rms,
+        future_share,
     })
 }
 

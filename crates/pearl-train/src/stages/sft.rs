@@ -400,6 +400,7 @@ impl Stage for SftStage {
             ("edit_noise_ratio".into(), es.noise_ratio),
             ("future_template_rms".into(), es.future_template_rms),
             ("summary_template_rms".into(), es.summary_template_rms),
+            ("edit_future_share".into(), es.future_share),
         ])
     }
     fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()> {
