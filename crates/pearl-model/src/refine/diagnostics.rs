@@ -11,7 +11,9 @@
 //! - edit spread: how much of the rounds' total edit `z_K - z_0` (Eq. (5) summed over k) changes
 //!   when only the rollout template changes. The world model's rollout is stochastic (its DDIM
 //!   start noise), so the part of the edit that follows the template is noise the action head
-//!   sees in training; the rest is a function of the observation and the plan.
+//!   sees in training; the rest is a function of the observation and the plan. And how much of
+//!   the edit changes when the FutureEncoder reads zeros instead: whether RefineNet reads the
+//!   future at all.
 
 use candle_core::{DType, Result, Tensor};
 use pearl_world_model::{LatentWorldModel, RolloutNoise};
