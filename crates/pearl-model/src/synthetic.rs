@@ -56,3 +56,17 @@ pub fn synthetic_window(
         dev,
     )
 }
+
+/// The small preset shrunk for tests (4-D actions and proprio, a 64-token vocabulary, one LLM
+/// layer): every module of the paper's network, fast enough to build per test.
+pub fn tiny_config() -> PearlConfig {
+    let mut cfg = PearlConfig::small().with_dims(4, 4).with_vocab(64);
+    cfg.backbone.llm.num_hidden_layers = 1;
+    cfg
+}
+
+/// A freshly initialised policy of `cfg` (parameter seed 0, the SFT trainable set), f32 on the CPU.
+pub fn tiny_policy(cfg: &PearlConfig) -> anyhow::Result<crate::policy::PearlPolicy> {
+    let store = pearl_nn::store::ParamStore::new(0, crate::params::trainable_sft);
+    crate::policy::PearlPolicy::new(cfg, store.vb(candle_core::DType::F32, &Device::Cpu))
+}

@@ -4,17 +4,15 @@
 use candle_core::{DType, Device, Tensor};
 use pearl_model::params::trainable_sft;
 use pearl_model::refine::FutureControl;
-use pearl_model::synthetic::synthetic_input;
+use pearl_model::synthetic::{synthetic_input, tiny_config, tiny_policy};
 use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
 use pearl_nn::store::ParamStore;
 
 fn policy(control: FutureControl) -> anyhow::Result<(PearlConfig, PearlPolicy)> {
-    let mut cfg = PearlConfig::small().with_dims(4, 4).with_vocab(64);
-    cfg.backbone.llm.num_hidden_layers = 1;
+    let mut cfg = tiny_config();
     cfg.refine.future_control = control;
-    let store = ParamStore::new(0, trainable_sft);
-    let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+    let p = tiny_policy(&cfg)?;
     Ok((cfg, p))
 }
 
@@ -153,8 +151,7 @@ fn edit_spread_separates_template_noise_from_the_edit() -> anyhow::Result<()> {
     let spread = |control: FutureControl| -> anyhow::Result<_> {
         let (mut cfg, _) = policy(control)?;
         cfg.refine.zero_out_proj = false;
-        let store = ParamStore::new(0, trainable_sft);
-        let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+        let p = tiny_policy(&cfg)?;
         let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
         Ok(p.edit_spread(&x, 2, &mut Rng::new(3))?)
     };
@@ -190,8 +187,7 @@ fn a_fixed_rollout_template_makes_the_future_deterministic() -> anyhow::Result<(
     let imagine = |fixed: bool, seed: u64| -> anyhow::Result<Tensor> {
         let (mut cfg, _) = policy(FutureControl::Imagined)?;
         cfg.refine.fixed_rollout_template = fixed;
-        let store = ParamStore::new(0, trainable_sft);
-        let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+        let p = tiny_policy(&cfg)?;
         let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
         let opts = ForwardOptions {
             k: 1,
@@ -204,8 +200,16 @@ fn a_fixed_rollout_template_makes_the_future_deterministic() -> anyhow::Result<(
     };
     assert!(diff(&imagine(false, 7)?, &imagine(false, 8)?)? > 1e-4);
     assert_eq!(diff(&imagine(true, 7)?, &imagine(true, 8)?)?, 0.0);
-    // The rows share the template: the same query would imagine the same future, and the two
-    // rows' (different) queries still imagine different ones.
+    // The rows share the template (a fresh one differs per row), and the two rows' different
+    // queries still imagine different futures from it.
+    let rows = |fixed: bool| -> anyhow::Result<f32> {
+        let mut cfg = tiny_config();
+        cfg.refine.fixed_rollout_template = fixed;
+        let n = tiny_policy(&cfg)?.rollout_noise(2, &mut Rng::new(5), DType::F32)?;
+        Ok(diff(&n.obs.get(0)?, &n.obs.get(1)?)? + diff(&n.action.get(0)?, &n.action.get(1)?)?)
+    };
+    assert_eq!(rows(true)?, 0.0);
+    assert!(rows(false)? > 1e-3);
     let f = imagine(true, 7)?;
     assert!(diff(&f.get(0)?, &f.get(1)?)? > 1e-6);
     let mut v = serde_json::to_value(PearlConfig::small().refine)?;

@@ -1,19 +1,15 @@
 //! RefineNet's output-projection init (`RefineConfig::zero_out_proj`): exactly zero by default,
 //! so the first update is the identity; PyTorch's default init as an ablation.
 
-use candle_core::{DType, Device};
-use pearl_model::params::trainable_sft;
-use pearl_model::synthetic::synthetic_input;
-use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy};
+use candle_core::Device;
+use pearl_model::synthetic::{synthetic_input, tiny_config, tiny_policy};
+use pearl_model::{ForwardOptions, PearlConfig};
 use pearl_nn::rng::Rng;
-use pearl_nn::store::ParamStore;
 
 fn delta_max(zero_out_proj: bool) -> anyhow::Result<f32> {
-    let mut cfg = PearlConfig::small().with_dims(4, 4).with_vocab(64);
-    cfg.backbone.llm.num_hidden_layers = 1;
+    let mut cfg = tiny_config();
     cfg.refine.zero_out_proj = zero_out_proj;
-    let store = ParamStore::new(0, trainable_sft);
-    let p = PearlPolicy::new(&cfg, store.vb(DType::F32, &Device::Cpu))?;
+    let p = tiny_policy(&cfg)?;
     let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
     let opts = ForwardOptions {
         k: 2,
