@@ -13,7 +13,7 @@ use crate::config::PearlConfig;
 use crate::meta_query::{MetaQueries, MetaQuerySplit};
 use crate::proprio::ProprioEncoder;
 use crate::refine::composer::WorldQueryComposer;
-use crate::refine::future_control::FutureControl;
+use crate::refine::future_control::{FutureControl, KnownFuture};
 use crate::refine::future_encoder::FutureEncoder;
 use crate::refine::refine_net::RefineNet;
 use crate::refine::rollout::{RefineTrace, RefinementLoop};
@@ -30,6 +30,9 @@ pub struct PolicyInput {
     pub text_ids: Tensor,
     /// Real prompt length of each row (empty: all L).
     pub text_len: Vec<usize>,
+    /// The recorded future frames (B, V, F, 3, S, S) in [0, 1], known in training and
+    /// validation batches only; read under `FutureControl::Real` alone.
+    pub future: Option<Tensor>,
 }
 
 /// Options of one forward.
@@ -196,8 +199,9 @@ impl PearlPolicy {
         } else {
             None
         };
+        let known = self.known_future(input, opts.k)?;
         let trace = self.refine.run(
-            self.world_model.as_ref(),
+            self.probed_world(&known),
             &z_vis,
             &z_tilde0,
             &z_0,
@@ -242,9 +246,10 @@ impl PearlPolicy {
     ) -> Result<crate::refine::diagnostics::EditSpread> {
         let (z_vis, z_tilde0, z_0) = self.noisy_plan(input, rng)?;
         let b = z_vis.dim(0)?;
+        let known = self.known_future(input, k)?;
         let refine = |lp: &crate::refine::rollout::RefinementLoop, noise: &RolloutNoise| {
             lp.run(
-                self.world_model.as_ref(),
+                self.probed_world(&known),
                 &z_vis,
                 &z_tilde0,
                 &z_0,
@@ -260,6 +265,33 @@ impl PearlPolicy {
         blind.future_control = crate::refine::FutureControl::Zeros;
         let z = refine(&blind, &na)?;
         crate::refine::diagnostics::edit_spread(&z_0, &a, &c, &z)
+    }
+
+    /// Under `FutureControl::Real` with `k` > 0 rounds, the input's recorded future as a world
+    /// model's answer; an error when the input has none (a simulator or a client never does).
+    fn known_future(&self, input: &PolicyInput, k: usize) -> Result<Option<KnownFuture<'_>>> {
+        if k == 0 || self.refine.future_control != FutureControl::Real {
+            return Ok(None);
+        }
+        let frames = input.future.as_ref().ok_or_else(|| {
+            candle_core::Error::Msg(
+                "future control `real` reads the recorded future frames, which only training \
+                 and validation batches carry; this policy cannot act without them"
+                    .into(),
+            )
+        })?;
+        Ok(Some(KnownFuture::encode(
+            self.world_model.as_ref(),
+            &frames.to_dtype(DType::F32)?,
+        )?))
+    }
+
+    /// The world model the refinement loop probes: the frozen one, or the known future.
+    fn probed_world<'a>(&'a self, known: &'a Option<KnownFuture<'a>>) -> &'a dyn LatentWorldModel {
+        match known {
+            Some(k) => k,
+            None => self.world_model.as_ref(),
+        }
     }
 
     /// `(z_vis, z~_0, z_0)` of an inference forward: `z_0` carries the plan noise (App. A).
@@ -330,6 +362,7 @@ impl PolicyInput {
             proprio,
             text_ids,
             text_len,
+            future: None,
         })
     }
 }

@@ -38,6 +38,7 @@ pub fn synthetic_input(
         proprio,
         text_ids,
         text_len: vec![text_len; batch],
+        future: None,
     })
 }
 

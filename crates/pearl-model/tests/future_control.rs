@@ -220,3 +220,53 @@ fn a_fixed_rollout_template_makes_the_future_deterministic() -> anyhow::Result<(
     assert!(!cfg.fixed_rollout_template);
     Ok(())
 }
+
+/// `FutureControl::Real`: every round reads the recorded future encoded by the world model's
+/// codec, whatever the query and the rollout template; an input without recorded frames (a
+/// simulator's, a client's) is refused with an error.
+#[test]
+fn real_reads_the_recorded_future_and_refuses_inputs_without_one() -> anyhow::Result<()> {
+    let (cfg, p) = policy(FutureControl::Real)?;
+    let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
+    let err = futures(&p, &x, true).unwrap_err().to_string();
+    assert!(err.contains("recorded future"), "{err}");
+    let wm = &cfg.world_model;
+    let s = wm.obs_encoder.image_size;
+    let recorded = |seed: u64| -> anyhow::Result<Tensor> {
+        let n = 2 * wm.num_views * wm.num_frames * 3 * s * s;
+        let v = Rng::new(seed).uniform_vec(n, 0.0, 1.0);
+        Ok(Tensor::from_vec(
+            v,
+            (2, wm.num_views, wm.num_frames, 3, s, s),
+            &Device::Cpu,
+        )?)
+    };
+    let frames = recorded(4)?;
+    let want = p.world_model().encode_frames(&frames)?;
+    let x = PolicyInput {
+        future: Some(frames),
+        ..x
+    };
+    let opts = ForwardOptions {
+        k: 2,
+        train: true,
+        plan_noise: true,
+    };
+    for seed in [7, 8] {
+        let out = p.forward(&x, opts, &mut Rng::new(seed))?;
+        assert_eq!(out.trace.rounds.len(), 2);
+        for r in &out.trace.rounds {
+            assert_eq!(diff(&r.o, &want)?, 0.0, "seed {seed}, round {}", r.k);
+        }
+    }
+    let other = PolicyInput {
+        future: Some(recorded(5)?),
+        ..x.clone()
+    };
+    assert!(diff(&futures(&p, &other, false)?[0], &want)? > 1e-4);
+    // At K = 0 nothing reads the future, so no recorded frames are needed.
+    let bare = PolicyInput { future: None, ..x };
+    let k0 = ForwardOptions { k: 0, ..opts };
+    assert!(p.forward(&bare, k0, &mut Rng::new(7)).is_ok());
+    Ok(())
+}

@@ -113,6 +113,9 @@ pub trait LatentWorldModel {
     /// Width of one patch token `C * pf * ph * pw`.
     fn patch_dim(&self) -> usize;
     fn num_patch_tokens(&self) -> usize;
+    /// Raw renders (B, V, F, 3, S, S) in [0, 1] -> latents (B, V, C, F, h, w): the world model's
+    /// targets (post-training) and the real future of [`LatentWorldModel::imagine`]'s answer.
+    fn encode_frames(&self, frames: &Tensor) -> Result<Tensor>;
     /// Latent (B, V, C, F, h, w) -> images (B, V, F, 3, S, S) in [0, 1].
     fn decode_frames(&self, latent: &Tensor) -> Result<Tensor>;
     /// Condition of the next autoregressive call from already decoded imagined frames
@@ -278,17 +281,6 @@ impl<C: LatentCodec> Uwm<C> {
             );
         }
         Ok(x)
-    }
-
-    /// Raw renders (B, V, F, 3, S, S) in [0, 1] -> latents (B, V, C, F, h, w) (posterior mean),
-    /// for post-training targets. Same transform as the condition path (UWM applies one
-    /// transform to current and next observations).
-    pub fn encode_frames(&self, images: &Tensor) -> Result<Tensor> {
-        let (b, x) = self.flatten_window(images)?;
-        let z = self
-            .codec
-            .encode(&self.transform(&x)?.to_dtype(self.dtype)?)?;
-        self.frames_to_latent(b, &z)
     }
 
     fn frames_to_latent(&self, b: usize, z: &Tensor) -> Result<Tensor> {
@@ -488,6 +480,16 @@ impl<C: LatentCodec> LatentWorldModel for Uwm<C> {
         }
         let x = noise.obs.to_device(&self.device)?.to_dtype(self.dtype)?;
         self.ddim_steps(cond, noise, x, usize::MAX, train)
+    }
+
+    /// Same transform as the condition path (UWM applies one transform to current and next
+    /// observations); the posterior mean.
+    fn encode_frames(&self, images: &Tensor) -> Result<Tensor> {
+        let (b, x) = self.flatten_window(images)?;
+        let z = self
+            .codec
+            .encode(&self.transform(&x)?.to_dtype(self.dtype)?)?;
+        self.frames_to_latent(b, &z)
     }
 
     fn latent_shape(&self) -> [usize; 5] {

@@ -32,7 +32,8 @@ pub struct PolicyArgs {
     #[arg(long)]
     pub k: Option<usize>,
     /// What the FutureEncoder reads at inference, overriding the checkpoint's: `imagined`,
-    /// `shuffled` (an earlier query's imagined future at batch 1) or `zeros` (an ablation).
+    /// `shuffled` (an earlier query's imagined future at batch 1) or `zeros` (an ablation);
+    /// `real` needs recorded futures and is refused here.
     #[arg(long, value_name = "CONTROL")]
     pub future_control: Option<String>,
     #[command(flatten)]
@@ -51,10 +52,18 @@ impl PolicyArgs {
             policy =
                 policy.with_future_control(FutureControl::parse(c).context("--future-control")?);
         }
-        match self.k {
-            Some(k) => policy.with_k(k).context("--k"),
-            None => Ok(policy),
+        let policy = match self.k {
+            Some(k) => policy.with_k(k).context("--k")?,
+            None => policy,
+        };
+        if policy.k() > 0 && policy.config().refine.future_control == FutureControl::Real {
+            anyhow::bail!(
+                "this policy reads the recorded future (future control `real`, an oracle of \
+                 training and validation), which no simulator or client sends; act with \
+                 `--future-control imagined` (or `zeros`), or with `--k 0`"
+            );
         }
+        Ok(policy)
     }
 }
 

@@ -96,6 +96,8 @@ pub struct TrainArgs {
     pub refine_memory: Option<String>,
     /// The future the FutureEncoder reads: `imagined` (the method), or the ablation controls
     /// `shuffled` (another sample's) and `zeros`; the checkpoint keeps it for evaluation.
+    /// `real` (the sample's recorded future, an oracle) trains a policy that is measured on
+    /// held-out batches only: it cannot act where no future is recorded.
     #[arg(long)]
     pub future_control: Option<String>,
     /// RefineNet's output projection at initialisation: `zeros` (the default: delta_k = 0 at

@@ -2,12 +2,15 @@
 //! future is worth): the imagined future `o_k` the FutureEncoder reads is either the world
 //! model's own (the method), another sample's, or a constant. Applied at training and at
 //! inference alike, so a control arm is trained and evaluated under the same replacement.
+//! One more, `Real`, is an oracle of training and validation only: the sample's recorded
+//! future, what a perfect world model would imagine.
 
 use std::collections::VecDeque;
 use std::sync::{Arc, Mutex};
 
 use candle_core::{Result, Tensor};
 use pearl_nn::rng::Rng;
+use pearl_world_model::{LatentWorldModel, RolloutNoise};
 use serde::{Deserialize, Serialize};
 
 /// What the FutureEncoder reads in place of `o_k = WM(q_k; eps_o)`.
@@ -23,16 +26,22 @@ pub enum FutureControl {
     Shuffled,
     /// A constant future (zeros); the world model is not called.
     Zeros,
+    /// The sample's real future: its recorded frames t+H, t+H+1 (the world model's training
+    /// target) encoded by the world model's codec, the same in every round; the world model is
+    /// not called. An upper bound on what a future can tell RefineNet: known in training and
+    /// validation batches only, so a policy trained with it cannot act in a simulator.
+    Real,
 }
 
 impl FutureControl {
-    pub const NAMES: [&'static str; 3] = ["imagined", "shuffled", "zeros"];
+    pub const NAMES: [&'static str; 4] = ["imagined", "shuffled", "zeros", "real"];
 
     pub fn parse(name: &str) -> anyhow::Result<Self> {
         match name {
             "imagined" => Ok(Self::Imagined),
             "shuffled" => Ok(Self::Shuffled),
             "zeros" => Ok(Self::Zeros),
+            "real" => Ok(Self::Real),
             other => anyhow::bail!(
                 "unknown future control `{other}` (known: {})",
                 Self::NAMES.join(", ")
@@ -95,6 +104,61 @@ impl FutureBank {
     }
 }
 
+/// A world model that answers every query with one known future latent (B, V, C, F, h, w), for
+/// [`FutureControl::Real`]; everything else is the wrapped model's.
+pub struct KnownFuture<'a> {
+    inner: &'a dyn LatentWorldModel,
+    latent: Tensor,
+}
+
+impl<'a> KnownFuture<'a> {
+    /// `frames` (B, V, F, 3, S, S) in [0, 1], encoded once by `inner`'s codec (no gradient).
+    pub fn encode(inner: &'a dyn LatentWorldModel, frames: &Tensor) -> Result<Self> {
+        let latent = inner.encode_frames(frames)?.detach();
+        Ok(Self { inner, latent })
+    }
+}
+
+impl LatentWorldModel for KnownFuture<'_> {
+    fn cond_dim(&self) -> usize {
+        self.inner.cond_dim()
+    }
+    fn encode_condition(&self, obs_window: &Tensor, train: bool) -> Result<Tensor> {
+        self.inner.encode_condition(obs_window, train)
+    }
+    fn imagine(&self, cond: &Tensor, _noise: &RolloutNoise, _train: bool) -> Result<Tensor> {
+        if cond.dim(0)? != self.latent.dim(0)? {
+            candle_core::bail!(
+                "known future has {} rows but the query {}",
+                self.latent.dim(0)?,
+                cond.dim(0)?
+            );
+        }
+        self.latent.to_dtype(cond.dtype())
+    }
+    fn latent_shape(&self) -> [usize; 5] {
+        self.inner.latent_shape()
+    }
+    fn patch_dim(&self) -> usize {
+        self.inner.patch_dim()
+    }
+    fn num_patch_tokens(&self) -> usize {
+        self.inner.num_patch_tokens()
+    }
+    fn encode_frames(&self, frames: &Tensor) -> Result<Tensor> {
+        self.inner.encode_frames(frames)
+    }
+    fn decode_frames(&self, latent: &Tensor) -> Result<Tensor> {
+        self.inner.decode_frames(latent)
+    }
+    fn condition_from_frames(&self, frames: &Tensor) -> Result<Tensor> {
+        self.inner.condition_from_frames(frames)
+    }
+    fn rollout_noise(&self, batch: usize, rng: &mut Rng) -> Result<RolloutNoise> {
+        self.inner.rollout_noise(batch, rng)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -141,6 +205,6 @@ mod tests {
         assert!(FutureControl::parse("noise")
             .unwrap_err()
             .to_string()
-            .contains("imagined, shuffled, zeros"));
+            .contains("imagined, shuffled, zeros, real"));
     }
 }

@@ -83,7 +83,8 @@ impl RefinementLoop {
     }
 
     /// The future round k's FutureEncoder reads under `future_control`: `o_k` itself, another
-    /// sample's (shuffled) or zeros (the world model is not called).
+    /// sample's (shuffled), zeros (the world model is not called), or `wm`'s answer when it is
+    /// the real future's `KnownFuture` (`Real`).
     pub fn controlled_future(
         &self,
         wm: &dyn LatentWorldModel,
@@ -93,7 +94,9 @@ impl RefinementLoop {
         train: bool,
     ) -> Result<Tensor> {
         match self.future_control {
-            FutureControl::Imagined => self.imagine(wm, q_k, noise, train),
+            // Under `Real` the policy hands the loop a `KnownFuture` world model, whose answer
+            // is the recorded future.
+            FutureControl::Imagined | FutureControl::Real => self.imagine(wm, q_k, noise, train),
             FutureControl::Shuffled => {
                 let o = self.imagine(wm, q_k, noise, train)?;
                 self.future_bank.shuffled(&o, k, train)

@@ -203,23 +203,28 @@ pub fn loss_weights(cfg: &PearlConfig) -> LossWeights {
     }
 }
 
-/// Rows of prompt ids of a collated batch.
-/// The policy input of a training batch (images, proprio, prompts without BOS) in `dtype`.
+/// The policy input of a training batch (images, proprio, prompts without BOS) in `dtype`,
+/// with the batch's recorded future frames (read by `FutureControl::Real` alone).
 pub fn policy_input(
     b: &BatchTensors,
     dtype: DType,
     bos_id: u32,
     pad_id: u32,
 ) -> anyhow::Result<PolicyInput> {
-    Ok(PolicyInput::from_prompt_rows(
+    let input = PolicyInput::from_prompt_rows(
         b.images.to_dtype(dtype)?,
         b.proprio.to_dtype(dtype)?,
         &prompt_rows(b)?,
         bos_id,
         pad_id,
-    )?)
+    )?;
+    Ok(PolicyInput {
+        future: Some(b.future.clone()),
+        ..input
+    })
 }
 
+/// Rows of prompt ids of a collated batch.
 pub fn prompt_rows(b: &BatchTensors) -> candle_core::Result<Vec<Vec<u32>>> {
     let ids = b.tokens.to_vec2::<u32>()?;
     let lens = b.token_lens.to_vec1::<u32>()?;

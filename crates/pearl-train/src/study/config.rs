@@ -326,8 +326,16 @@ impl StudyConfig {
                 .into_iter()
                 .flatten()
             {
-                pearl_model::refine::FutureControl::parse(c)
+                let control = pearl_model::refine::FutureControl::parse(c)
                     .with_context(|| format!("arm `{}`", a.name))?;
+                if control == pearl_model::refine::FutureControl::Real {
+                    anyhow::bail!(
+                        "arm `{}`: future control `real` needs recorded futures, and every \
+                         study arm is evaluated in a simulator; train it with `pearl train \
+                         --future-control real` and compare held-out losses",
+                        a.name
+                    );
+                }
             }
             if !matches!(a.out_init(), "zeros" | "default") {
                 anyhow::bail!(

@@ -57,6 +57,9 @@ impl LatentWorldModel for CountingWorldModel<'_> {
     fn num_patch_tokens(&self) -> usize {
         self.inner.num_patch_tokens()
     }
+    fn encode_frames(&self, frames: &Tensor) -> CResult<Tensor> {
+        self.inner.encode_frames(frames)
+    }
     fn decode_frames(&self, latent: &Tensor) -> CResult<Tensor> {
         self.inner.decode_frames(latent)
     }
