@@ -186,6 +186,32 @@ impl PearlPolicy {
         opts: ForwardOptions,
         rng: &mut Rng,
     ) -> Result<PolicyOutput> {
+        self.forward_with(&self.refine, input, opts, rng)
+    }
+
+    /// [`Self::forward`] with the FutureEncoder reading `control` instead of the configured
+    /// future, the same draws from `rng`: what the future is worth to this checkpoint
+    /// (`pearl wm-eval --policy`).
+    pub fn forward_under(
+        &self,
+        control: FutureControl,
+        input: &PolicyInput,
+        opts: ForwardOptions,
+        rng: &mut Rng,
+    ) -> Result<PolicyOutput> {
+        let mut lp = self.refine.clone();
+        lp.future_control = control;
+        lp.future_bank = Default::default();
+        self.forward_with(&lp, input, opts, rng)
+    }
+
+    fn forward_with(
+        &self,
+        lp: &RefinementLoop,
+        input: &PolicyInput,
+        opts: ForwardOptions,
+        rng: &mut Rng,
+    ) -> Result<PolicyOutput> {
         let (z_vis, z_tilde0) = self.encode(input, opts.train)?;
         let b = z_vis.dim(0)?;
         let z_0 = if opts.plan_noise {
@@ -199,8 +225,8 @@ impl PearlPolicy {
         } else {
             None
         };
-        let known = self.known_future(input, opts.k)?;
-        let trace = self.refine.run(
+        let known = self.known_future(input, opts.k, lp.future_control)?;
+        let trace = lp.run(
             self.probed_world(&known),
             &z_vis,
             &z_tilde0,
@@ -246,7 +272,7 @@ impl PearlPolicy {
     ) -> Result<crate::refine::diagnostics::EditSpread> {
         let (z_vis, z_tilde0, z_0) = self.noisy_plan(input, rng)?;
         let b = z_vis.dim(0)?;
-        let known = self.known_future(input, k)?;
+        let known = self.known_future(input, k, self.refine.future_control)?;
         let refine = |lp: &crate::refine::rollout::RefinementLoop, noise: &RolloutNoise| {
             lp.run(
                 self.probed_world(&known),
@@ -267,10 +293,16 @@ impl PearlPolicy {
         crate::refine::diagnostics::edit_spread(&z_0, &a, &c, &z)
     }
 
-    /// Under `FutureControl::Real` with `k` > 0 rounds, the input's recorded future as a world
-    /// model's answer; an error when the input has none (a simulator or a client never does).
-    fn known_future(&self, input: &PolicyInput, k: usize) -> Result<Option<KnownFuture<'_>>> {
-        if k == 0 || self.refine.future_control != FutureControl::Real {
+    /// Under `control` = `FutureControl::Real` with `k` > 0 rounds, the input's recorded future
+    /// as a world model's answer; an error when the input has none (a simulator or a client
+    /// never does).
+    fn known_future(
+        &self,
+        input: &PolicyInput,
+        k: usize,
+        control: FutureControl,
+    ) -> Result<Option<KnownFuture<'_>>> {
+        if k == 0 || control != FutureControl::Real {
             return Ok(None);
         }
         let frames = input.future.as_ref().ok_or_else(|| {

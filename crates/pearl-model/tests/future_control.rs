@@ -264,6 +264,11 @@ fn real_reads_the_recorded_future_and_refuses_inputs_without_one() -> anyhow::Re
         ..x.clone()
     };
     assert!(diff(&futures(&p, &other, false)?[0], &want)? > 1e-4);
+    // `forward_under` is the same forward under another control (`pearl wm-eval --policy`).
+    let (_, imagined) = policy(FutureControl::Imagined)?;
+    let under = imagined.forward_under(FutureControl::Real, &x, opts, &mut Rng::new(7))?;
+    let own = p.forward(&x, opts, &mut Rng::new(7))?;
+    assert_eq!(bits(&under.actions)?, bits(&own.actions)?);
     // At K = 0 nothing reads the future, so no recorded frames are needed.
     let bare = PolicyInput { future: None, ..x };
     let k0 = ForwardOptions { k: 0, ..opts };

@@ -80,6 +80,13 @@ pub struct WmEvalReport {
     /// RMS change of `z_K` with a zero future, over `edit_rms`: how much of the edit reads the
     /// future at all.
     pub edit_future_share: Option<f64>,
+    /// `--policy` at its K > 0: the held-out action MSE (normalised units, the whole chunk, the
+    /// same plan noise and template) with the FutureEncoder reading the imagined future, a
+    /// zero future, and the sample's recorded future (`FutureControl::Real`): what each future
+    /// is worth to this checkpoint.
+    pub action_mse_imagined: Option<f64>,
+    pub action_mse_zeros: Option<f64>,
+    pub action_mse_real: Option<f64>,
 }
 
 /// Held-out frames, their real and imagined futures (for the figure).
@@ -170,6 +177,7 @@ pub fn evaluate(
     let mut ps = (0.0, 0.0, 0usize);
     let mut edit = (0.0, 0.0, 0usize);
     let mut chain = [0.0f64; 4];
+    let mut actions = [0.0f64; 3];
     let mut bar = crate::progress::TrainProgress::new(picked.len() as u64, 0);
     let mut done = 0u64;
     for (bi, chunk) in picked.chunks(cfg.batch_size.max(2)).enumerate() {
@@ -216,6 +224,25 @@ pub fn evaluate(
                 edit.0 += e.edit_rms.powi(2) * bsz as f64;
                 edit.1 += e.template_rms.powi(2) * bsz as f64;
                 edit.2 += bsz;
+                let ar = |control| -> anyhow::Result<f64> {
+                    let mut r = Rng::derive(cfg.seed, &format!("wm-eval/actions/{bi}"));
+                    let opts = pearl_model::ForwardOptions {
+                        k,
+                        train: false,
+                        plan_noise: true,
+                    };
+                    let out = p.forward_under(control, &input, opts, &mut r)?;
+                    let mse = (out.actions.to_dtype(DType::F32)? - &b.actions)?
+                        .sqr()?
+                        .mean_all()?
+                        .to_dtype(DType::F64)?
+                        .to_scalar::<f64>()?;
+                    Ok(mse * bsz as f64)
+                };
+                use pearl_model::refine::FutureControl as F;
+                for (acc, c) in actions.iter_mut().zip([F::Imagined, F::Zeros, F::Real]) {
+                    *acc += ar(c)?;
+                }
                 for (acc, v) in chain.iter_mut().zip([
                     e.future_template_rms,
                     e.summary_template_rms,
@@ -294,6 +321,9 @@ pub fn evaluate(
         summary_template_rms: (edit.2 > 0).then(|| (chain[1] / edit.2 as f64).sqrt()),
         summary_rms: (edit.2 > 0).then(|| (chain[2] / edit.2 as f64).sqrt()),
         edit_future_share: (edit.2 > 0 && edit.0 > 0.0).then(|| (chain[3] / edit.0).sqrt()),
+        action_mse_imagined: (edit.2 > 0).then(|| actions[0] / edit.2 as f64),
+        action_mse_zeros: (edit.2 > 0).then(|| actions[1] / edit.2 as f64),
+        action_mse_real: (edit.2 > 0).then(|| actions[2] / edit.2 as f64),
     };
     Ok((report, WmEvalFrames { real, imagined }))
 }

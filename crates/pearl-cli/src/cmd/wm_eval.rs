@@ -94,6 +94,15 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
         if let Some(f) = report.edit_future_share {
             println!("a zero future changes the rounds' edit by {f:.5} of its size");
         }
+        if let (Some(i), Some(z), Some(r)) = (
+            report.action_mse_imagined,
+            report.action_mse_zeros,
+            report.action_mse_real,
+        ) {
+            println!(
+                "held-out action MSE with the imagined future {i:.5} | a zero future {z:.5} | the recorded future {r:.5}"
+            );
+        }
     }
     Ok(())
 }

@@ -492,6 +492,10 @@ mod tests {
                 .unwrap_err()
         )
         .contains("unknown future control"));
+        assert!(
+            err(serde_json::json!([{"name": "a", "k": 4, "future_control": "real"}]))
+                .contains("needs recorded futures")
+        );
         assert!(err(serde_json::json!([{"name": "a", "k": 4, "from": "b"}])).contains("not an arm"));
         assert!(err(serde_json::json!([
             {"name": "a", "k": 4}, {"name": "b", "k": 2, "from": "a"}
