@@ -92,17 +92,19 @@ impl PearlPolicy {
         let hidden = cfg.backbone.llm.hidden_size;
         let r = &cfg.refine;
         let wm = &cfg.world_model;
+        let patch = r.future_patch.unwrap_or(wm.patch);
+        let (patch_dim, patch_tokens) = wm.patch_layout(patch)?;
         let refine = RefinementLoop {
             schedule: RefineSchedule::new(r)?,
             composer: WorldQueryComposer::new(r, wm.cond_dim(), vb.clone())?,
             future_encoder: FutureEncoder::new(
                 r,
-                wm.patch_dim(),
-                wm.num_patch_tokens(),
+                patch_dim,
+                patch_tokens,
                 vb.pp("future_encoder"),
             )?,
             refine_net: RefineNet::new(r, vb.pp("refine_net"))?,
-            patch: wm.patch,
+            patch,
             detach_world_model: r.detach_world_model,
             detach_trunk: r.detach_trunk,
             future_control: r.future_control,

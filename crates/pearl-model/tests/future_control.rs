@@ -275,3 +275,37 @@ fn real_reads_the_recorded_future_and_refuses_inputs_without_one() -> anyhow::Re
     assert!(p.forward(&bare, k0, &mut Rng::new(7)).is_ok());
     Ok(())
 }
+
+/// `RefineConfig::future_patch`: the FutureEncoder reads the future in finer patches (more
+/// position embeddings, narrower input projection) and the policy still runs; a patch that does
+/// not divide the latent is an error at construction.
+#[test]
+fn a_finer_future_patch_gives_more_tokens() -> anyhow::Result<()> {
+    let mut cfg = tiny_config();
+    let wm = cfg.world_model.clone();
+    let (dim, tokens) = wm.patch_layout(wm.patch)?;
+    assert_eq!((dim, tokens), (wm.patch_dim(), wm.num_patch_tokens()));
+    let fine = [wm.patch[0], wm.patch[1] / 2, wm.patch[2] / 2];
+    let (fdim, ftokens) = wm.patch_layout(fine)?;
+    assert_eq!((fdim * 4, ftokens), (dim, tokens * 4));
+    cfg.refine.future_patch = Some(fine);
+    let p = tiny_policy(&cfg)?;
+    let x = synthetic_input(&cfg, 2, 5, &mut Rng::new(1), &Device::Cpu)?;
+    let out = p.forward(
+        &x,
+        ForwardOptions {
+            k: 2,
+            train: false,
+            plan_noise: true,
+        },
+        &mut Rng::new(7),
+    )?;
+    assert_eq!(out.trace.rounds.len(), 2);
+    cfg.refine.future_patch = Some([wm.patch[0], 3, 3]);
+    let err = tiny_policy(&cfg)
+        .err()
+        .map(|e| e.to_string())
+        .unwrap_or_default();
+    assert!(err.contains("does not divide"), "{err}");
+    Ok(())
+}

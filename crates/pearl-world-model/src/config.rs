@@ -248,6 +248,17 @@ impl UwmConfig {
         (self.num_frames / self.patch[0]) * (hw / self.patch[1]) * (hw / self.patch[2])
     }
 
+    /// `(patch_dim, tokens)` of the latent cut into `patch` = `[pf, ph, pw]` patches (the DiT's
+    /// own: [`Self::patch_dim`], [`Self::num_patch_tokens`]); an error when it does not divide.
+    pub fn patch_layout(&self, patch: [usize; 3]) -> anyhow::Result<(usize, usize)> {
+        let [v, c, f, h, w] = self.latent_shape();
+        let [pf, ph, pw] = patch;
+        if pf == 0 || ph == 0 || pw == 0 || f % pf != 0 || h % ph != 0 || w % pw != 0 {
+            anyhow::bail!("patch {patch:?} does not divide the latent (F, h, w) = ({f}, {h}, {w})");
+        }
+        Ok((c * pf * ph * pw, v * (f / pf) * (h / ph) * (w / pw)))
+    }
+
     /// All observation patch tokens (paper 98, small 32).
     pub fn num_patch_tokens(&self) -> usize {
         self.num_views * self.patches_per_view()

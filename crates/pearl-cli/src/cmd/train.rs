@@ -116,6 +116,11 @@ pub struct TrainArgs {
     /// imagined future is a deterministic function of the world query (an ablation control).
     #[arg(long)]
     pub fixed_rollout_template: bool,
+    /// The FutureEncoder's patch over the future latent as `F,H,W` (e.g. `2,2,2`; default: the
+    /// world model's DiT patch): a finer patch reads the future at a higher resolution (an
+    /// ablation).
+    #[arg(long, value_name = "F,H,W", value_parser = parse_patch)]
+    pub future_patch: Option<[usize; 3]>,
     /// Patch size of both vision towers (small preset 8: an 8 x 8 grid per 64 px view; 4 gives
     /// 16 x 16). Must divide the towers' image size.
     #[arg(long)]
@@ -215,9 +220,20 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
         lambda_align: x.lambda_align,
         detach_trunk: x.detach_trunk.then_some(true),
         fixed_rollout_template: x.fixed_rollout_template.then_some(true),
+        future_patch: x.future_patch,
         vision_patch: x.vision_patch,
         proprio_history: x.proprio_history,
     };
     pearl_train::stages::sft::train(&a, &o)?;
     finish(&a.out)
+}
+
+/// `F,H,W` -> `[F, H, W]` (`--future-patch`).
+fn parse_patch(s: &str) -> Result<[usize; 3], String> {
+    let v: Vec<usize> = s
+        .split(',')
+        .map(|x| x.trim().parse::<usize>())
+        .collect::<Result<_, _>>()
+        .map_err(|e| format!("`{s}`: {e}"))?;
+    <[usize; 3]>::try_from(v).map_err(|_| format!("`{s}`: give three sizes, F,H,W"))
 }

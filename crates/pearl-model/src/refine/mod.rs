@@ -74,6 +74,12 @@ pub struct RefineConfig {
     /// default.
     #[serde(default)]
     pub fixed_rollout_template: bool,
+    /// The FutureEncoder's patch `[pf, ph, pw]` over the future latent `o_k`; `None` (the
+    /// default) reads the world model's own DiT patch tokens, as App. A describes. A finer patch
+    /// gives more, smaller tokens: an ablation of the future's resolution (at the small scale a
+    /// DiT token covers 16 x 16 px of a 64 px view).
+    #[serde(default)]
+    pub future_patch: Option<[usize; 3]>,
 }
 
 fn zero_out_proj_default() -> bool {
@@ -133,6 +139,7 @@ impl RefineConfig {
             zero_out_proj: true,
             detach_trunk: false,
             fixed_rollout_template: false,
+            future_patch: None,
         }
     }
 

@@ -48,6 +48,8 @@ pub struct SftOptions {
     pub detach_trunk: Option<bool>,
     /// One fixed rollout template (`RefineConfig::fixed_rollout_template`).
     pub fixed_rollout_template: Option<bool>,
+    /// The FutureEncoder's patch (`RefineConfig::future_patch`).
+    pub future_patch: Option<[usize; 3]>,
     /// Weight of the teacher-alignment loss (paper Tables 9 / 10: 1 on LIBERO, 8 on RoboCasa;
     /// 0 turns it off, an ablation).
     pub lambda_align: Option<f64>,
@@ -72,6 +74,7 @@ impl Default for SftOptions {
             zero_out_proj: None,
             detach_trunk: None,
             fixed_rollout_template: None,
+            future_patch: None,
             lambda_align: None,
             vision_patch: None,
             proprio_history: None,
@@ -119,6 +122,9 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
     }
     if let Some(f) = o.fixed_rollout_template {
         cfg.refine.fixed_rollout_template = f;
+    }
+    if let Some(p) = o.future_patch {
+        cfg.refine.future_patch = Some(p);
     }
     if let Some(l) = o.lambda_align {
         if !(l.is_finite() && l >= 0.0) {
