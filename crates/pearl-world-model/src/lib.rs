@@ -17,5 +17,5 @@ pub use ddim::{Ddim, DdimConfig, PredictionType};
 pub use meta::ShapeRecorder;
 pub use patch::{patchify, unpatchify};
 pub use schedule::{squaredcos_cap_v2_alphas_cumprod, squaredcos_cap_v2_betas};
-pub use uwm::{LatentWorldModel, RolloutNoise, Uwm};
+pub use uwm::{ImagineOverride, LatentWorldModel, RolloutNoise, Uwm};
 pub use vae::{LatentCodec, SdxlVae, SmallVae, VaeLoss};

@@ -130,6 +130,46 @@ pub trait LatentWorldModel {
     fn rollout_noise(&self, batch: usize, rng: &mut Rng) -> Result<RolloutNoise>;
 }
 
+/// A world model that wraps another and answers [`LatentWorldModel::imagine`] itself, everything
+/// else being the wrapped model's (the blanket impl below): a rollout counter, a known future.
+pub trait ImagineOverride {
+    fn inner(&self) -> &dyn LatentWorldModel;
+    fn imagine(&self, cond: &Tensor, noise: &RolloutNoise, train: bool) -> Result<Tensor>;
+}
+
+impl<T: ImagineOverride> LatentWorldModel for T {
+    fn cond_dim(&self) -> usize {
+        self.inner().cond_dim()
+    }
+    fn encode_condition(&self, obs_window: &Tensor, train: bool) -> Result<Tensor> {
+        self.inner().encode_condition(obs_window, train)
+    }
+    fn imagine(&self, cond: &Tensor, noise: &RolloutNoise, train: bool) -> Result<Tensor> {
+        ImagineOverride::imagine(self, cond, noise, train)
+    }
+    fn latent_shape(&self) -> [usize; 5] {
+        self.inner().latent_shape()
+    }
+    fn patch_dim(&self) -> usize {
+        self.inner().patch_dim()
+    }
+    fn num_patch_tokens(&self) -> usize {
+        self.inner().num_patch_tokens()
+    }
+    fn encode_frames(&self, frames: &Tensor) -> Result<Tensor> {
+        self.inner().encode_frames(frames)
+    }
+    fn decode_frames(&self, latent: &Tensor) -> Result<Tensor> {
+        self.inner().decode_frames(latent)
+    }
+    fn condition_from_frames(&self, frames: &Tensor) -> Result<Tensor> {
+        self.inner().condition_from_frames(frames)
+    }
+    fn rollout_noise(&self, batch: usize, rng: &mut Rng) -> Result<RolloutNoise> {
+        self.inner().rollout_noise(batch, rng)
+    }
+}
+
 /// UWM with a codec `C`.
 pub struct Uwm<C: LatentCodec> {
     cfg: UwmConfig,

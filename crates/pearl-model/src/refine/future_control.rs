@@ -10,7 +10,7 @@ use std::sync::{Arc, Mutex};
 
 use candle_core::{Result, Tensor};
 use pearl_nn::rng::Rng;
-use pearl_world_model::{LatentWorldModel, RolloutNoise};
+use pearl_world_model::{ImagineOverride, LatentWorldModel, RolloutNoise};
 use serde::{Deserialize, Serialize};
 
 /// What the FutureEncoder reads in place of `o_k = WM(q_k; eps_o)`.
@@ -105,7 +105,7 @@ impl FutureBank {
 }
 
 /// A world model that answers every query with one known future latent (B, V, C, F, h, w), for
-/// [`FutureControl::Real`]; everything else is the wrapped model's.
+/// [`FutureControl::Real`]; everything else is the wrapped model's ([`ImagineOverride`]).
 pub struct KnownFuture<'a> {
     inner: &'a dyn LatentWorldModel,
     latent: Tensor,
@@ -119,12 +119,9 @@ impl<'a> KnownFuture<'a> {
     }
 }
 
-impl LatentWorldModel for KnownFuture<'_> {
-    fn cond_dim(&self) -> usize {
-        self.inner.cond_dim()
-    }
-    fn encode_condition(&self, obs_window: &Tensor, train: bool) -> Result<Tensor> {
-        self.inner.encode_condition(obs_window, train)
+impl ImagineOverride for KnownFuture<'_> {
+    fn inner(&self) -> &dyn LatentWorldModel {
+        self.inner
     }
     fn imagine(&self, cond: &Tensor, _noise: &RolloutNoise, _train: bool) -> Result<Tensor> {
         if cond.dim(0)? != self.latent.dim(0)? {
@@ -135,27 +132,6 @@ impl LatentWorldModel for KnownFuture<'_> {
             );
         }
         self.latent.to_dtype(cond.dtype())
-    }
-    fn latent_shape(&self) -> [usize; 5] {
-        self.inner.latent_shape()
-    }
-    fn patch_dim(&self) -> usize {
-        self.inner.patch_dim()
-    }
-    fn num_patch_tokens(&self) -> usize {
-        self.inner.num_patch_tokens()
-    }
-    fn encode_frames(&self, frames: &Tensor) -> Result<Tensor> {
-        self.inner.encode_frames(frames)
-    }
-    fn decode_frames(&self, latent: &Tensor) -> Result<Tensor> {
-        self.inner.decode_frames(latent)
-    }
-    fn condition_from_frames(&self, frames: &Tensor) -> Result<Tensor> {
-        self.inner.condition_from_frames(frames)
-    }
-    fn rollout_noise(&self, batch: usize, rng: &mut Rng) -> Result<RolloutNoise> {
-        self.inner.rollout_noise(batch, rng)
     }
 }
 

@@ -13,7 +13,7 @@ use pearl_model::{PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
 use pearl_rl::reward::{process_rewards, reward_beta_index};
 use pearl_rl::{branch_actions, branch_latents, repeat_branches, FrameRgb, RewardScorer, RlConfig};
-use pearl_world_model::{LatentWorldModel, RolloutNoise};
+use pearl_world_model::{ImagineOverride, LatentWorldModel, RolloutNoise};
 
 use crate::imagery::frames_rgb;
 
@@ -37,37 +37,13 @@ impl<'a> CountingWorldModel<'a> {
     }
 }
 
-impl LatentWorldModel for CountingWorldModel<'_> {
-    fn cond_dim(&self) -> usize {
-        self.inner.cond_dim()
-    }
-    fn encode_condition(&self, obs_window: &Tensor, train: bool) -> CResult<Tensor> {
-        self.inner.encode_condition(obs_window, train)
+impl ImagineOverride for CountingWorldModel<'_> {
+    fn inner(&self) -> &dyn LatentWorldModel {
+        self.inner
     }
     fn imagine(&self, cond: &Tensor, noise: &RolloutNoise, train: bool) -> CResult<Tensor> {
         self.rows.set(self.rows.get() + cond.dim(0)?);
         self.inner.imagine(cond, noise, train)
-    }
-    fn latent_shape(&self) -> [usize; 5] {
-        self.inner.latent_shape()
-    }
-    fn patch_dim(&self) -> usize {
-        self.inner.patch_dim()
-    }
-    fn num_patch_tokens(&self) -> usize {
-        self.inner.num_patch_tokens()
-    }
-    fn encode_frames(&self, frames: &Tensor) -> CResult<Tensor> {
-        self.inner.encode_frames(frames)
-    }
-    fn decode_frames(&self, latent: &Tensor) -> CResult<Tensor> {
-        self.inner.decode_frames(latent)
-    }
-    fn condition_from_frames(&self, frames: &Tensor) -> CResult<Tensor> {
-        self.inner.condition_from_frames(frames)
-    }
-    fn rollout_noise(&self, batch: usize, rng: &mut Rng) -> CResult<RolloutNoise> {
-        self.inner.rollout_noise(batch, rng)
     }
 }
 
