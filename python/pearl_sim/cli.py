@@ -1,4 +1,4 @@
-"""`pearl-sim` command line: record-metaworld, record-libero, eval-metaworld, eval-libero."""
+"""`pearl-sim` command line: record-metaworld, record-libero, eval-metaworld, eval-libero, filmstrip."""
 
 from __future__ import annotations
 
@@ -90,6 +90,16 @@ def build_parser() -> argparse.ArgumentParser:
     lb.add_argument("--full-render", action="store_true", help="keep MuJoCo anti-aliasing and reflections (slower, ~4x)")
     lb.add_argument("--out", required=True, type=Path)
     lb.add_argument("--video-dir", type=Path, default=None)
+
+    f = sub.add_parser("filmstrip", help="rollout videos -> a contact-sheet PNG (and a small tiled GIF) to commit")
+    f.add_argument("videos", nargs="+", type=Path, help="GIFs written by `pearl eval --video-dir`")
+    f.add_argument("--out", required=True, type=Path, help="contact-sheet PNG: one row of frames per video")
+    f.add_argument("--frames", type=_positive_int, default=8, help="evenly spaced frames per row")
+    f.add_argument("--size", type=_positive_int, default=96, help="px per frame in the PNG")
+    f.add_argument("--gif", type=Path, default=None, help="also write the videos side by side as one GIF")
+    f.add_argument("--gif-size", type=_positive_int, default=128, help="px per tile in the GIF")
+    f.add_argument("--gif-stride", type=_positive_int, default=4, help="keep every n-th frame in the GIF")
+    f.add_argument("--fps", type=_positive_int, default=10)
     return p
 
 
@@ -144,6 +154,11 @@ def main(argv: list[str] | None = None) -> int:
                            replan_steps=args.replan_steps, env_seed=args.env_seed, fast_render=not args.full_render,
                            video_dir=args.video_dir, max_steps=args.max_steps)
             print(json.dumps(res["summary"], indent=1))
+        elif args.cmd == "filmstrip":
+            from .filmstrip import filmstrip
+
+            print(json.dumps(filmstrip(args.videos, args.out, frames=args.frames, size=args.size, gif=args.gif,
+                                       gif_size=args.gif_size, gif_stride=args.gif_stride, fps=args.fps), indent=1))
     except PearlSimError as e:
         print(f"pearl-sim: error: {e}", file=sys.stderr)
         return 2
