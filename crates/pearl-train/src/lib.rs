@@ -15,6 +15,7 @@ pub mod progress;
 pub mod stages;
 pub mod study;
 pub mod wm_eval;
+pub mod wm_latents;
 
 pub use pearl_nn::optim::{
     clip_coef, clip_grad_norm, grad_norm, AdamW, AdamWConfig, LrSchedule, ParamGroup,

@@ -340,6 +340,8 @@ pub struct WmEvalRun {
     pub eval: WmEvalConfig,
     /// Write `wm_eval.json` and `wm_eval.png` (real | imagined futures) here.
     pub out: Option<std::path::PathBuf>,
+    /// Also write the latents of every dataset row here (`crate::wm_latents`).
+    pub dump_latents: Option<std::path::PathBuf>,
     /// Where the world model (and the policy) run.
     pub device: candle_core::Device,
 }
@@ -384,6 +386,24 @@ pub fn run(r: &WmEvalRun) -> anyhow::Result<WmEvalReport> {
         None => None,
     };
     let (report, frames) = evaluate(&uwm, &data, &r.eval, policy.as_ref(), &dev)?;
+    if let Some(dir) = &r.dump_latents {
+        let d = crate::wm_latents::dump_latents(
+            &uwm,
+            &data,
+            &r.dataset,
+            r.eval.batch_size,
+            r.eval.seed,
+            dir,
+            &dev,
+        )?;
+        eprintln!(
+            "wrote the latents of {} rows ({} + {} values each) to {}",
+            d.rows,
+            d.current_dim,
+            d.future_dim,
+            dir.display()
+        );
+    }
     if let Some(out) = &r.out {
         std::fs::create_dir_all(out)?;
         pearl_nn::io::write_json_atomic(&out.join("wm_eval.json"), &report)?;

@@ -352,6 +352,48 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
             "{per_view:?} vs {all}"
         );
     }
+
+    // `--dump-latents`: every row of the first dataset, joinable by (episode, frame), seeded.
+    let dump = |dir: &Path| {
+        pearl_train::wm_latents::dump_latents(
+            wm.world_model(),
+            &wd,
+            &data,
+            4,
+            0,
+            dir,
+            &Device::Cpu,
+        )
+    };
+    let d = dump(&tmp.path().join("latents"))?;
+    assert_eq!(d.rows, wd.ds.num_frames());
+    let [v, c, f, h, w] = d.latent_shape;
+    assert_eq!((d.current_dim, d.future_dim), (v * c * h * w, v * c * f * h * w));
+    let read = |dir: &Path, name: &str| -> anyhow::Result<Vec<f32>> {
+        match pearl_rl::npy::decode(&std::fs::read(dir.join(name))?)?.data {
+            pearl_rl::npy::NpyData::F32(x) => Ok(x),
+            other => anyhow::bail!("{name}: {other:?}"),
+        }
+    };
+    let dir = tmp.path().join("latents");
+    let fut = read(&dir, "future_latents.npy")?;
+    let imag = read(&dir, "imagined_latents.npy")?;
+    assert_eq!(fut.len(), d.rows * d.future_dim);
+    assert_eq!(imag.len(), fut.len());
+    assert!(fut.iter().chain(&imag).all(|x| x.is_finite()));
+    assert_ne!(fut, imag, "the imagined future is not the recorded one");
+    let frames = read(&dir, "frame_index.npy")?;
+    let episodes = read(&dir, "episode_index.npy")?;
+    let mut keys: Vec<(u32, u32)> = episodes
+        .iter()
+        .zip(&frames)
+        .map(|(&e, &f)| (e as u32, f as u32))
+        .collect();
+    keys.sort_unstable();
+    keys.dedup();
+    assert_eq!(keys.len(), d.rows, "each (episode, frame) once");
+    dump(&tmp.path().join("again"))?;
+    assert_eq!(read(&tmp.path().join("again"), "imagined_latents.npy")?, imag);
     Ok(())
 }
 

@@ -30,6 +30,11 @@ pub struct WmEvalArgs {
     /// Write `wm_eval.json` and `wm_eval.png` (real | imagined futures) here.
     #[arg(long)]
     pub out: Option<PathBuf>,
+    /// Also write the codec's and the world model's latents of every dataset row here, as
+    /// NumPy arrays (current frame, recorded future, imagined future; for
+    /// `scripts/future_information.py --latents`).
+    #[arg(long)]
+    pub dump_latents: Option<PathBuf>,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -49,6 +54,7 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
             ..WmEvalConfig::default()
         },
         out: a.out,
+        dump_latents: a.dump_latents,
         device: a.device.device()?,
     };
     let report = pearl_train::wm_eval::run(&r)?;

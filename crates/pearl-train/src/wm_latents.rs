@@ -1,0 +1,120 @@
+//! `pearl wm-eval --dump-latents DIR`: the world model's latents of every dataset row, as
+//! NumPy arrays, for probes outside the policy (`scripts/future_information.py --latents`).
+//!
+//! The question they answer: does the codec's latent of a frame still hold what the policy
+//! needs from it (where the hand is, to about a centimetre), and does the imagined latent hold
+//! it? Per row t of the first dataset (every episode, training and held-out alike; the probe
+//! splits by episode):
+//!
+//! * `current_latents.npy`: the codec's latent of frame t (the last frame of the observation
+//!   window), all views: `(N, V * C * h * w)`;
+//! * `future_latents.npy`: the codec's latent of the recorded future frames t+H, t+H+1 (what
+//!   `FutureControl::Real` feeds the FutureEncoder): `(N, V * C * F * h * w)`;
+//! * `imagined_latents.npy`: the world model's imagination of them from the real window, with
+//!   the rollout the policy uses (a seeded template per batch), same shape;
+//! * `episode_index.npy`, `frame_index.npy`: `(N,)` float32, to join with the dataset's rows;
+//! * `latents.json`: shapes, the world model's latent layout, the dataset.
+
+use std::path::Path;
+
+use candle_core::{DType, Tensor};
+use pearl_nn::rng::Rng;
+use pearl_world_model::{LatentWorldModel, SmallVae, Uwm};
+use serde::Serialize;
+
+use crate::stages::data::DataSetup;
+
+/// What `latents.json` records.
+#[derive(Clone, Debug, Serialize)]
+pub struct LatentDump {
+    pub rows: usize,
+    /// `[V, C, F, h, w]` of one imagined / future latent.
+    pub latent_shape: [usize; 5],
+    pub current_dim: usize,
+    pub future_dim: usize,
+    pub seed: u64,
+    pub dataset: String,
+}
+
+fn flatten(t: &Tensor) -> anyhow::Result<Vec<f32>> {
+    Ok(t.to_dtype(DType::F32)?.flatten_all()?.to_vec1::<f32>()?)
+}
+
+fn write_npy(path: &Path, shape: &[usize], data: &[f32]) -> anyhow::Result<()> {
+    let bytes = pearl_rl::npy::encode_f32(shape, data)?;
+    pearl_nn::io::write_bytes_atomic(path, &bytes)
+}
+
+/// Encode, imagine and write the latents of every row of `data` into `dir`.
+pub fn dump_latents(
+    uwm: &Uwm<SmallVae>,
+    data: &DataSetup,
+    dataset: &Path,
+    batch_size: usize,
+    seed: u64,
+    dir: &Path,
+    dev: &candle_core::Device,
+) -> anyhow::Result<LatentDump> {
+    // The first dataset's rows only: (episode, frame) identifies a row within one dataset.
+    let n_first = data.ds.num_frames();
+    let mut rows: Vec<usize> = data
+        .train_rows
+        .iter()
+        .chain(&data.val_rows)
+        .copied()
+        .filter(|&r| r < n_first)
+        .collect();
+    rows.sort_unstable();
+    if rows.is_empty() {
+        anyhow::bail!("{}: no rows to encode", dataset.display());
+    }
+    std::fs::create_dir_all(dir)?;
+    let builder = data.builder(pearl_data::ImageMode::Eval)?;
+    let shape = uwm.latent_shape();
+    let [views, _, frames, _, _] = shape;
+    let (mut cur, mut fut, mut img, mut eps, mut frs) = (vec![], vec![], vec![], vec![], vec![]);
+    let mut bar = crate::progress::TrainProgress::new(rows.len() as u64, 0);
+    let mut done = 0u64;
+    for (bi, chunk) in rows.chunks(batch_size.max(1)).enumerate() {
+        let batch = pearl_data::loader::build_batch(&builder, bi as u64, chunk, seed)?;
+        eps.extend(batch.episodes.iter().map(|&e| e as f32));
+        frs.extend(batch.frames.iter().map(|&f| f as f32));
+        let b = batch.to_tensors(dev)?;
+        let bsz = chunk.len();
+        let s = b.teacher.dim(3)?;
+        let current = b
+            .teacher
+            .reshape((bsz, views, frames, 3, s, s))?
+            .narrow(2, frames - 1, 1)?;
+        // The codec encodes F frames per view at once: repeat the current frame, keep one.
+        let current_lat = uwm
+            .encode_frames(&current.repeat((1, 1, frames, 1, 1, 1))?)?
+            .narrow(3, 0, 1)?;
+        cur.extend(flatten(&current_lat)?);
+        fut.extend(flatten(&uwm.encode_frames(&b.future)?)?);
+        let cond = uwm.encode_condition(&b.teacher, false)?;
+        let mut rng = Rng::derive(seed, &format!("wm-latents/{bi}"));
+        let noise = uwm.rollout_noise(bsz, &mut rng)?;
+        img.extend(flatten(&uwm.imagine(&cond, &noise, false)?)?);
+        done += bsz as u64;
+        bar.update(done, 0.0, bsz);
+    }
+    bar.finish();
+    let n = rows.len();
+    let (cd, fd) = (cur.len() / n, fut.len() / n);
+    write_npy(&dir.join("current_latents.npy"), &[n, cd], &cur)?;
+    write_npy(&dir.join("future_latents.npy"), &[n, fd], &fut)?;
+    write_npy(&dir.join("imagined_latents.npy"), &[n, fd], &img)?;
+    write_npy(&dir.join("episode_index.npy"), &[n], &eps)?;
+    write_npy(&dir.join("frame_index.npy"), &[n], &frs)?;
+    let rep = LatentDump {
+        rows: n,
+        latent_shape: shape,
+        current_dim: cd,
+        future_dim: fd,
+        seed,
+        dataset: dataset.display().to_string(),
+    };
+    pearl_nn::io::write_json_atomic(&dir.join("latents.json"), &rep)?;
+    Ok(rep)
+}
