@@ -11,6 +11,12 @@ chunk; `pearl wm-eval --policy` measures what the policy extracts from the futur
 
     python scripts/future_information.py data/metaworld5g [--history 8] [--horizon 8]
 
+With `--latents DIR` (written by `pearl wm-eval --dump-latents DIR` on the same dataset) it
+also asks what the world model's latents keep of that information: the hand position read
+back from the codec's latent of the current frame, of the recorded future frames and from the
+imagined future (RMS error in cm, against the same probe on the current frame's pixels with
+`--pixels`), and the chunk fitted from history + task + each latent.
+
 Needs numpy and pyarrow (the simulator venv has both). Prints held-out chunk MSE in the
 dataset's action units (Meta-World's are already in [-1, 1], the policy's normalised units).
 """
@@ -23,8 +29,10 @@ import numpy as np
 import pyarrow.parquet as pq
 
 
-def load(root):
+def load(root, images=False):
     cols = ["observation.state", "action", "episode_index", "frame_index", "task_index"]
+    if images:
+        cols += ["observation.images.image", "observation.images.wrist_image"]
     files = sorted(glob.glob(os.path.join(root, "data", "*", "*.parquet")))
     if not files:
         raise SystemExit(f"{root}: no data/*/*.parquet (a LeRobot v3 dataset?)")
@@ -34,7 +42,9 @@ def load(root):
 
 
 def features(d, history, horizon):
-    """Per frame: (history [P*S], future states [2*S], task one-hot, chunk [H*A], episode)."""
+    """Per frame: (history [P*S], future states [2*S], task one-hot, chunk [H*A], episode, row).
+
+    Also returns the normalisation (lo, hi) and the current state of each row."""
     st, act, ep = d["observation.state"], d["action"], d["episode_index"]
     lo, hi = np.quantile(st, 0.01, axis=0), np.quantile(st, 0.99, axis=0)
     st = 2 * (st - lo) / np.maximum(hi - lo, 1e-8) - 1
@@ -54,7 +64,8 @@ def features(d, history, horizon):
             fut.append(st[f].ravel())
             chunk.append(act[c].ravel())
             rows.append(idx[t])
-    return (np.array(hist), np.array(fut), onehot[rows], np.array(chunk), ep[rows])
+    rows = np.array(rows)
+    return (np.array(hist), np.array(fut), onehot[rows], np.array(chunk), ep[rows], rows, (lo, hi), st[rows])
 
 
 def ridge(xtr, ytr, xte, lam):
@@ -81,9 +92,12 @@ def main():
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--future-noise", type=float, nargs="*", default=[0.05, 0.1, 0.2],
                     help="std of Gaussian noise on the normalised future state (a blurred future)")
+    ap.add_argument("--latents", default=None, help="a `pearl wm-eval --dump-latents` directory")
+    ap.add_argument("--pixels", action="store_true", help="with --latents: also read the hand from the pixels")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
-    hist, fut, task, chunk, ep = features(load(a.dataset), a.history, a.horizon)
+    d = load(a.dataset, images=a.pixels)
+    hist, fut, task, chunk, ep, rows, (lo, hi), cur = features(d, a.history, a.horizon)
     eps = np.unique(ep)
     held = rng.choice(eps, size=max(1, len(eps) // 10), replace=False)
     te = np.isin(ep, held)
@@ -102,6 +116,81 @@ def main():
         lin = ((ridge(x[~te], chunk[~te], x[te], 1e-3) - chunk[te]) ** 2).mean()
         ftr, fte = relu_features(x[~te], x[te], a.width, rng)
         nl = ((ridge(ftr, chunk[~te], fte, 1.0) - chunk[te]) ** 2).mean()
+        print(f"| {name} | {lin:.5f} | {nl:.5f} |")
+    if a.latents:
+        latent_probes(a, d, rows, te, ep, hist, task, chunk, fut, cur, lo, hi, rng)
+
+
+def ridge_cv(xtr, ytr, xte, ep_tr, rng, lams=(1e-2, 1e-1, 1.0, 10.0, 100.0)):
+    """Ridge with the penalty chosen on 10 % of the training episodes, refitted on all."""
+    eps = np.unique(ep_tr)
+    inner = np.isin(ep_tr, rng.choice(eps, size=max(1, len(eps) // 10), replace=False))
+    errs = [((ridge(xtr[~inner], ytr[~inner], xtr[inner], lam) - ytr[inner]) ** 2).mean() for lam in lams]
+    return ridge(xtr, ytr, xte, lams[int(np.argmin(errs))])
+
+
+def read_npy(path):
+    if not os.path.exists(path):
+        raise SystemExit(f"{path} is missing: write it with `pearl wm-eval ... --dump-latents DIR`")
+    return np.load(path)
+
+
+def decode_images(d, rows):
+    """Both views of the given rows, flattened, in [0, 1] (PNG bytes in the parquet rows)."""
+    import io
+
+    from PIL import Image
+
+    out = []
+    for r in rows:
+        views = [np.asarray(Image.open(io.BytesIO(d[k][r]["bytes"])).convert("RGB"), np.float32) / 255.0
+                 for k in ("observation.images.image", "observation.images.wrist_image")]
+        out.append(np.concatenate([v.ravel() for v in views]))
+    return np.array(out, np.float32)
+
+
+def latent_probes(a, d, rows, te, ep, hist, task, chunk, fut, cur, lo, hi, rng):
+    """What the codec / imagined latents keep of the hand position, and of the chunk."""
+    key = {(int(e), int(f)): i for i, (e, f) in enumerate(zip(read_npy(os.path.join(a.latents, "episode_index.npy")),
+                                                                 read_npy(os.path.join(a.latents, "frame_index.npy"))))}
+    try:
+        order = np.array([key[(int(d["episode_index"][r]), int(d["frame_index"][r]))] for r in rows])
+    except KeyError as e:
+        raise SystemExit(f"{a.latents} has no latent for (episode, frame) {e}: dumped from another dataset?")
+    lat = {n: read_npy(os.path.join(a.latents, f"{n}_latents.npy"))[order] for n in ("current", "future", "imagined")}
+    # Normalised units -> cm for the hand's xyz (the first three state dims).
+    to_cm = 100 * (hi[:3] - lo[:3]) / 2
+    sdim = cur.shape[1]
+    fut_xyz = np.hstack([fut[:, :3], fut[:, sdim:sdim + 3]])
+
+    def readout(name, x, y, per):
+        ftr, fte = relu_features(x[~te], x[te], a.width, rng)
+        nl = ridge_cv(ftr, y[~te], fte, ep[~te], rng)
+        cm = lambda p: np.sqrt((((p - y[te]) * np.tile(to_cm, per)) ** 2).mean(0)).reshape(per, 3).mean(0)  # noqa: E731
+        fmt = lambda p: " / ".join(f"{v:.2f}" for v in cm(p))  # noqa: E731
+        # A linear fit on more inputs than ~5000 (the pixels) costs minutes: left out.
+        lin = fmt(ridge_cv(x[~te], y[~te], x[te], ep[~te], rng)) if x.shape[1] <= 5000 else "-"
+        print(f"| {name} | {lin} | {fmt(nl)} |")
+
+    print(f"\nHand position read back (held-out RMS error in cm, x / y / z; the hand's range "
+          f"{' / '.join(f'{v:.0f}' for v in 2 * to_cm)} cm)")
+    print("| from | linear (ridge) | random ReLU features |\n|---|---|---|")
+    readout("nothing (the mean)", np.zeros((len(cur), 1)), cur[:, :3], 1)
+    if a.pixels:
+        readout("current frame: pixels (both views)", decode_images(d, rows), cur[:, :3], 1)
+    readout("current frame: codec latent", lat["current"], cur[:, :3], 1)
+    readout("future frames t+H, t+H+1: codec latent", lat["future"], fut_xyz, 2)
+    readout("future frames: imagined latent", lat["imagined"], fut_xyz, 2)
+    readout("future frames: history + task (no frame)", np.hstack([hist, task]), fut_xyz, 2)
+
+    print("\nChunk from history + task + ... (held-out MSE)")
+    print("| features | linear (ridge) | random ReLU features |\n|---|---|---|")
+    for name, x in [("nothing more", np.hstack([hist, task])),
+                    ("recorded future: codec latent", np.hstack([hist, task, lat["future"]])),
+                    ("imagined future latent", np.hstack([hist, task, lat["imagined"]]))]:
+        lin = ((ridge_cv(x[~te], chunk[~te], x[te], ep[~te], rng) - chunk[te]) ** 2).mean()
+        ftr, fte = relu_features(x[~te], x[te], a.width, rng)
+        nl = ((ridge_cv(ftr, chunk[~te], fte, ep[~te], rng) - chunk[te]) ** 2).mean()
         print(f"| {name} | {lin:.5f} | {nl:.5f} |")
 
 

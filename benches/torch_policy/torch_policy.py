@@ -104,13 +104,24 @@ class SmallPearl(nn.Module):
         self.slots = nn.Parameter(torch.randn(4, 128))
         self.p_vis = nn.MultiheadAttention(128, 4, batch_first=True)
         self.p_plan = nn.MultiheadAttention(128, 4, batch_first=True)
-        self.q_out_v, self.q_out_p = nn.Linear(128, 64), nn.Linear(128, 64)
-        # world model: 16 tokens (4 action + 8 latent patches + 4 registers), depth 2, width 128
+        # The world query: 4 slots x (cond_dim / 4); cond_dim = 256 (global, the AdaLN part) +
+        # 2048 (the current-frame latent, 2 views x 4 x 16 x 16; `UwmConfig::latent_condition`).
+        self.q_out_v, self.q_out_p = nn.Linear(128, 576), nn.Linear(128, 576)
+        # world model (`UwmConfig::small`): 40 tokens (4 action + 32 latent patches of 4 x 2 x 4 x 4
+        # = 128 values, 16 per view + 4 registers), depth 2, width 128; AdaLN input 256 + 64
+        self.cond_patch = nn.Linear(128, 128)
+        self.act_in = nn.Sequential(nn.Linear(4, 512), nn.Mish(), nn.Linear(512, 128))
+        self.wm_t = nn.Sequential(nn.Linear(128, 256), nn.Mish(), nn.Linear(256, 64))
         self.wm_in = nn.Linear(128, 128)
-        self.wm_t = nn.Linear(128, 128)
-        self.dit = nn.ModuleList([AdaLnBlock(128, 4, 256 + 128, cross=False) for _ in range(2)])
+        self.wm_pos = nn.Parameter(torch.randn(1, 40, 128) * 0.02)
+        self.wm_regs = nn.Parameter(torch.randn(1, 4, 128) * 0.02)
+        self.dit = nn.ModuleList([AdaLnBlock(128, 4, 256 + 64, cross=False) for _ in range(2)])
+        self.wm_head = nn.Linear(256 + 64, 2 * 128)
+        self.wm_head_lin = nn.Linear(128, 128)
         self.wm_out = nn.Linear(128, 128)
         self.fe_in = nn.Linear(128, 128)
+        self.fe_pos = nn.Parameter(torch.randn(1, 32, 128) * 0.02)
+        self.fe_summary = nn.Parameter(torch.randn(1, 4, 128) * 0.02)
         self.fe = nn.ModuleList([Block(128, 4, 512) for _ in range(2)])
         self.refine = nn.ModuleList([AdaLnBlock(128, 4, 128) for _ in range(4)])
         self.refine_out = nn.Linear(128, 128)
@@ -126,17 +137,28 @@ class SmallPearl(nn.Module):
             t = b(t)
         return t[:, prefix:]
 
-    def imagine(self, q, noise):
+    def imagine(self, q, noise, action_noise):
+        b = q.shape[0]
+        glob = q[:, :256]
+        # The current-frame latent (2 views x 4 x 16 x 16), its frame repeated over the patch's
+        # 2 frames, cut into [2, 4, 4] patches: 32 tokens of 128 values.
+        lat = q[:, 256:].reshape(b, 2, 4, 1, 16, 16).expand(-1, -1, -1, 2, -1, -1)
+        lat = lat.reshape(b, 2, 4, 1, 2, 4, 4, 4, 4).permute(0, 1, 3, 5, 7, 2, 4, 6, 8).reshape(b, 32, 128)
+        cond_tok = self.cond_patch(lat)
+        act_tok = self.act_in(action_noise)
+        regs = self.wm_regs.expand(b, -1, -1)
         x = noise
         for step in range(10):
-            temb = torch.full((q.shape[0], 128), float(step))
-            c = torch.cat([q, self.wm_t(temb)], -1)
-            h = self.wm_in(x)
+            temb = torch.full((b, 128), float(step))
+            c = torch.cat([glob, self.wm_t(temb)], -1)
+            h = torch.cat([act_tok, self.wm_in(x) + cond_tok, regs], 1) + self.wm_pos
             for blk in self.dit:
                 h = blk(h, c)
-            eps = self.wm_out(h)
-            x = x - 0.1 * eps  # the DDIM update's arithmetic is negligible next to the network
-        return x[:, 4:12]
+            shift, scale = self.wm_head(F.silu(c)).unsqueeze(1).chunk(2, -1)
+            h = self.wm_head_lin(F.layer_norm(h, h.shape[-1:]) * (1 + scale) + shift)
+            x0 = self.wm_out(h[:, 4:36])
+            x = 0.9 * x0 + 0.1 * x  # the DDIM update's arithmetic is negligible next to the network
+        return x
 
     def pool(self, attn, out, tokens):
         s = self.slots.unsqueeze(0).expand(tokens.shape[0], -1, -1)
@@ -163,16 +185,16 @@ class SmallPearl(nn.Module):
         z = self.bottleneck(h[:, -12:])
         z_vis, plan = z[:, :4], z[:, 4:]
         q_anchor = self.pool(self.p_vis, self.q_out_v, z_vis)
-        noise = torch.randn(b, 16, 128)
+        noise, action_noise = torch.randn(b, 32, 128), torch.randn(b, 4, 4)
         for r in range(k):
             q = q_anchor + 0.1 * self.pool(self.p_plan, self.q_out_p, plan)
-            o = self.imagine(q, noise)
-            s = torch.cat([torch.zeros(b, 4, 128), self.fe_in(o)], 1)
+            o = self.imagine(q, noise, action_noise)
+            s = torch.cat([self.fe_summary.expand(b, -1, -1), self.fe_in(o) + self.fe_pos], 1)
             for blk in self.fe:
                 s = blk(s)
-            s = s[:, :4]
+            s = F.layer_norm(s[:, :4], (128,))
             c = s.mean(1) + math.sin(r)
-            mem = torch.cat([s, z_vis], 1)
+            mem = s  # RefineNet's memory is the future summary s_k (`RefineMemory::Future`)
             hh = plan
             for blk in self.refine:
                 hh = blk(hh, c, mem)
@@ -216,7 +238,7 @@ def sft_setup(m):
             p.requires_grad_(False)
     for part in [m.dino, m.siglip, m.proj, m.llm]:
         add_lora(part)
-    for part in [m.wm_in, m.wm_t, m.dit, m.wm_out]:
+    for part in [m.cond_patch, m.act_in, m.wm_t, m.wm_in, m.dit, m.wm_head, m.wm_head_lin, m.wm_out]:
         for p in part.parameters():
             p.requires_grad_(False)
     return [p for p in m.parameters() if p.requires_grad]

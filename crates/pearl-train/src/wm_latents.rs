@@ -12,7 +12,8 @@
 //!   `FutureControl::Real` feeds the FutureEncoder): `(N, V * C * F * h * w)`;
 //! * `imagined_latents.npy`: the world model's imagination of them from the real window, with
 //!   the rollout the policy uses (a seeded template per batch), same shape;
-//! * `episode_index.npy`, `frame_index.npy`: `(N,)` float32, to join with the dataset's rows;
+//! * `episode_index.npy`, `frame_index.npy` (within the episode), `index.npy` (the dataset
+//!   row): `(N,)` float32, to join with the dataset's rows;
 //! * `latents.json`: shapes, the world model's latent layout, the dataset.
 
 use std::path::Path;
@@ -78,7 +79,9 @@ pub fn dump_latents(
     for (bi, chunk) in rows.chunks(batch_size.max(1)).enumerate() {
         let batch = pearl_data::loader::build_batch(&builder, bi as u64, chunk, seed)?;
         eps.extend(batch.episodes.iter().map(|&e| e as f32));
-        frs.extend(batch.frames.iter().map(|&f| f as f32));
+        for &row in chunk {
+            frs.push(data.ds.locate(row)?.1 as f32);
+        }
         let b = batch.to_tensors(dev)?;
         let bsz = chunk.len();
         let s = b.teacher.dim(3)?;
@@ -107,6 +110,8 @@ pub fn dump_latents(
     write_npy(&dir.join("imagined_latents.npy"), &[n, fd], &img)?;
     write_npy(&dir.join("episode_index.npy"), &[n], &eps)?;
     write_npy(&dir.join("frame_index.npy"), &[n], &frs)?;
+    let index: Vec<f32> = rows.iter().map(|&r| r as f32).collect();
+    write_npy(&dir.join("index.npy"), &[n], &index)?;
     let rep = LatentDump {
         rows: n,
         latent_shape: shape,

@@ -392,6 +392,9 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     keys.sort_unstable();
     keys.dedup();
     assert_eq!(keys.len(), d.rows, "each (episode, frame) once");
+    let index = read(&dir, "index.npy")?;
+    assert!(index.iter().enumerate().all(|(i, &r)| r as usize == i));
+    assert_eq!(frames.iter().filter(|&&f| f == 0.0).count(), wd.ds.num_episodes());
     dump(&tmp.path().join("again"))?;
     assert_eq!(read(&tmp.path().join("again"), "imagined_latents.npy")?, imag);
     Ok(())
