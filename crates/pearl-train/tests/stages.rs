@@ -355,20 +355,15 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
 
     // `--dump-latents`: every row of the first dataset, joinable by (episode, frame), seeded.
     let dump = |dir: &Path| {
-        pearl_train::wm_latents::dump_latents(
-            wm.world_model(),
-            &wd,
-            &data,
-            4,
-            0,
-            dir,
-            &Device::Cpu,
-        )
+        pearl_train::wm_latents::dump_latents(wm.world_model(), &wd, &data, 4, 0, dir, &Device::Cpu)
     };
     let d = dump(&tmp.path().join("latents"))?;
     assert_eq!(d.rows, wd.ds.num_frames());
     let [v, c, f, h, w] = d.latent_shape;
-    assert_eq!((d.current_dim, d.future_dim), (v * c * h * w, v * c * f * h * w));
+    assert_eq!(
+        (d.current_dim, d.future_dim),
+        (v * c * h * w, v * c * f * h * w)
+    );
     let read = |dir: &Path, name: &str| -> anyhow::Result<Vec<f32>> {
         match pearl_rl::npy::decode(&std::fs::read(dir.join(name))?)?.data {
             pearl_rl::npy::NpyData::F32(x) => Ok(x),
@@ -394,9 +389,15 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     assert_eq!(keys.len(), d.rows, "each (episode, frame) once");
     let index = read(&dir, "index.npy")?;
     assert!(index.iter().enumerate().all(|(i, &r)| r as usize == i));
-    assert_eq!(frames.iter().filter(|&&f| f == 0.0).count(), wd.ds.num_episodes());
+    assert_eq!(
+        frames.iter().filter(|&&f| f == 0.0).count(),
+        wd.ds.num_episodes()
+    );
     dump(&tmp.path().join("again"))?;
-    assert_eq!(read(&tmp.path().join("again"), "imagined_latents.npy")?, imag);
+    assert_eq!(
+        read(&tmp.path().join("again"), "imagined_latents.npy")?,
+        imag
+    );
     Ok(())
 }
 
