@@ -14,8 +14,7 @@ chunk; `pearl wm-eval --policy` measures what the policy extracts from the futur
 With `--latents DIR` (written by `pearl wm-eval --dump-latents DIR` on the same dataset) it
 also asks what the world model's latents keep of that information: the hand position read
 back from the codec's latent of the current frame, of the recorded future frames and from the
-imagined future (RMS error in cm, against the same probe on the current frame's pixels with
-`--pixels`), and the chunk fitted from history + task + each latent.
+imagined future (RMS error in cm), and the chunk fitted from history + task + each latent.
 
 Needs numpy and pyarrow (the simulator venv has both). Prints held-out chunk MSE in the
 dataset's action units (Meta-World's are already in [-1, 1], the policy's normalised units).
@@ -29,10 +28,8 @@ import numpy as np
 import pyarrow.parquet as pq
 
 
-def load(root, images=False):
+def load(root):
     cols = ["observation.state", "action", "episode_index", "frame_index", "task_index"]
-    if images:
-        cols += ["observation.images.image", "observation.images.wrist_image"]
     files = sorted(glob.glob(os.path.join(root, "data", "*", "*.parquet")))
     if not files:
         raise SystemExit(f"{root}: no data/*/*.parquet (a LeRobot v3 dataset?)")
@@ -93,10 +90,9 @@ def main():
     ap.add_argument("--future-noise", type=float, nargs="*", default=[0.05, 0.1, 0.2],
                     help="std of Gaussian noise on the normalised future state (a blurred future)")
     ap.add_argument("--latents", default=None, help="a `pearl wm-eval --dump-latents` directory")
-    ap.add_argument("--pixels", action="store_true", help="with --latents: also read the hand from the pixels")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
-    d = load(a.dataset, images=a.pixels)
+    d = load(a.dataset)
     hist, fut, task, chunk, ep, rows, (lo, hi), cur = features(d, a.history, a.horizon)
     eps = np.unique(ep)
     held = rng.choice(eps, size=max(1, len(eps) // 10), replace=False)
@@ -135,20 +131,6 @@ def read_npy(path):
     return np.load(path)
 
 
-def decode_images(d, rows):
-    """Both views of the given rows, flattened, in [0, 1] (PNG bytes in the parquet rows)."""
-    import io
-
-    from PIL import Image
-
-    out = []
-    for r in rows:
-        views = [np.asarray(Image.open(io.BytesIO(d[k][r]["bytes"])).convert("RGB"), np.float32) / 255.0
-                 for k in ("observation.images.image", "observation.images.wrist_image")]
-        out.append(np.concatenate([v.ravel() for v in views]))
-    return np.array(out, np.float32)
-
-
 def latent_probes(a, d, rows, te, ep, hist, task, chunk, fut, cur, lo, hi, rng):
     """What the codec / imagined latents keep of the hand position, and of the chunk."""
     key = {(int(e), int(f)): i for i, (e, f) in enumerate(zip(read_npy(os.path.join(a.latents, "episode_index.npy")),
@@ -168,16 +150,12 @@ def latent_probes(a, d, rows, te, ep, hist, task, chunk, fut, cur, lo, hi, rng):
         nl = ridge_cv(ftr, y[~te], fte, ep[~te], rng)
         cm = lambda p: np.sqrt((((p - y[te]) * np.tile(to_cm, per)) ** 2).mean(0)).reshape(per, 3).mean(0)  # noqa: E731
         fmt = lambda p: " / ".join(f"{v:.2f}" for v in cm(p))  # noqa: E731
-        # A linear fit on more inputs than ~5000 (the pixels) costs minutes: left out.
-        lin = fmt(ridge_cv(x[~te], y[~te], x[te], ep[~te], rng)) if x.shape[1] <= 5000 else "-"
-        print(f"| {name} | {lin} | {fmt(nl)} |")
+        print(f"| {name} | {fmt(ridge_cv(x[~te], y[~te], x[te], ep[~te], rng))} | {fmt(nl)} |")
 
     print(f"\nHand position read back (held-out RMS error in cm, x / y / z; the hand's range "
           f"{' / '.join(f'{v:.0f}' for v in 2 * to_cm)} cm)")
     print("| from | linear (ridge) | random ReLU features |\n|---|---|---|")
     readout("nothing (the mean)", np.zeros((len(cur), 1)), cur[:, :3], 1)
-    if a.pixels:
-        readout("current frame: pixels (both views)", decode_images(d, rows), cur[:, :3], 1)
     readout("current frame: codec latent", lat["current"], cur[:, :3], 1)
     readout("future frames t+H, t+H+1: codec latent", lat["future"], fut_xyz, 2)
     readout("future frames: imagined latent", lat["imagined"], fut_xyz, 2)

@@ -67,6 +67,11 @@ impl TrainProgress {
     /// Record that optimizer step `step` (1-based count of completed steps) finished with `loss`
     /// on `batch_size` samples.
     pub fn update(&mut self, step: u64, loss: f64, batch_size: usize) {
+        self.update_with(step, batch_size, &format!("loss {loss:.4}"));
+    }
+
+    /// [`Self::update`] for work that has no loss: `what` leads the message instead.
+    pub fn update_with(&mut self, step: u64, batch_size: usize, what: &str) {
         self.samples += batch_size as u64;
         let secs = self.started.elapsed().as_secs_f64();
         self.last_rate = if secs > 0.0 {
@@ -76,7 +81,7 @@ impl TrainProgress {
         };
         self.bar.set_position(step);
         self.bar
-            .set_message(format!("loss {loss:.4} | {:.1} samples/s", self.last_rate));
+            .set_message(format!("{what} | {:.1} samples/s", self.last_rate));
     }
 
     /// Average samples per second since this bar was created.

@@ -99,8 +99,17 @@ pub fn dump_latents(
         let mut rng = Rng::derive(seed, &format!("wm-latents/{bi}"));
         let noise = uwm.rollout_noise(bsz, &mut rng)?;
         img.extend(flatten(&uwm.imagine(&cond, &noise, false)?)?);
+        let before = done;
         done += bsz as u64;
-        bar.update(done, 0.0, bsz);
+        bar.update_with(done, bsz, "rows encoded and imagined");
+        // A hidden bar (a log file) still gets a line every tenth of the rows.
+        let n = rows.len() as u64;
+        if bar.is_hidden() && (before * 10 / n != done * 10 / n || done == n) {
+            bar.println(format!(
+                "latents: {done}/{n} rows ({:.1} rows/s)",
+                bar.samples_per_sec()
+            ));
+        }
     }
     bar.finish();
     let n = rows.len();
