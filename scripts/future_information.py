@@ -14,7 +14,11 @@ chunk; `pearl wm-eval --policy` measures what the policy extracts from the futur
 With `--latents DIR` (written by `pearl wm-eval --dump-latents DIR` on the same dataset) it
 also asks what the world model's latents keep of that information: the hand position read
 back from the codec's latent of the current frame, of the recorded future frames and from the
-imagined future (RMS error in cm), and the chunk fitted from history + task + each latent.
+imagined future (RMS error in cm), and the chunk fitted from history + task + each latent,
+with the current frame's latent as the control (the world model imagines from it). A dump
+written with `--policy CKPT` also holds that policy's chunks: then it fits the policy's own
+held-out residual from each latent (`--residual-only` prints just that table), which asks
+whether the imagined future holds anything this policy does not already read.
 
 Needs numpy and pyarrow (the simulator venv has both). Prints held-out chunk MSE in the
 dataset's action units (Meta-World's are already in [-1, 1], the policy's normalised units).
@@ -68,6 +72,9 @@ def features(d, history, horizon):
 def ridge(xtr, ytr, xte, lam):
     xtr = np.hstack([xtr, np.ones((len(xtr), 1))])
     xte = np.hstack([xte, np.ones((len(xte), 1))])
+    if len(xtr) < xtr.shape[1]:
+        # Fewer rows than features: the dual form, the same solution.
+        return xte @ (xtr.T @ np.linalg.solve(xtr @ xtr.T + lam * np.eye(len(xtr)), ytr))
     w = np.linalg.solve(xtr.T @ xtr + lam * np.eye(xtr.shape[1]), xtr.T @ ytr)
     return xte @ w
 
@@ -90,6 +97,10 @@ def main():
     ap.add_argument("--future-noise", type=float, nargs="*", default=[0.05, 0.1, 0.2],
                     help="std of Gaussian noise on the normalised future state (a blurred future)")
     ap.add_argument("--latents", default=None, help="a `pearl wm-eval --dump-latents` directory")
+    ap.add_argument("--residual-only", action="store_true",
+                    help="print only the policy-residual probe (a dump written with --policy)")
+    ap.add_argument("--residual-pca", type=int, default=32,
+                    help="principal components per latent in the policy-residual probe")
     a = ap.parse_args()
     rng = np.random.default_rng(a.seed)
     d = load(a.dataset)
@@ -107,7 +118,12 @@ def main():
     for sd in a.future_noise:
         noisy = fut + rng.normal(scale=sd, size=fut.shape)
         sets[f"history + task + future state, noise std {sd}"] = np.hstack([hist, task, noisy])
-    print("| features | linear (ridge) | random ReLU features |\n|---|---|---|")
+    if a.residual_only:
+        if not a.latents:
+            raise SystemExit("--residual-only reads a latent dump: give --latents DIR")
+        sets = {}
+    else:
+        print("| features | linear (ridge) | random ReLU features |\n|---|---|---|")
     for name, x in sets.items():
         lin = ((ridge(x[~te], chunk[~te], x[te], 1e-3) - chunk[te]) ** 2).mean()
         ftr, fte = relu_features(x[~te], x[te], a.width, rng)
@@ -135,8 +151,16 @@ def latent_probes(a, d, rows, te, ep, hist, task, chunk, fut, cur, lo, hi, rng):
     """What the codec / imagined latents keep of the hand position, and of the chunk."""
     key = {(int(e), int(f)): i for i, (e, f) in enumerate(zip(read_npy(os.path.join(a.latents, "episode_index.npy")),
                                                                  read_npy(os.path.join(a.latents, "frame_index.npy"))))}
+    want = [(int(d["episode_index"][r]), int(d["frame_index"][r])) for r in rows]
+    if a.residual_only:
+        # A `--dump-held-out` dump holds the held-out episodes alone: probe the rows it has.
+        have = np.array([k in key for k in want])
+        if not have.any():
+            raise SystemExit(f"{a.latents} has no latent for any row of {a.dataset}: dumped from another dataset?")
+        want = [k for k, h in zip(want, have) if h]
+        hist, task, ep = hist[have], task[have], ep[have]
     try:
-        order = np.array([key[(int(d["episode_index"][r]), int(d["frame_index"][r]))] for r in rows])
+        order = np.array([key[k] for k in want])
     except KeyError as e:
         raise SystemExit(f"{a.latents} has no latent for (episode, frame) {e}: dumped from another dataset?")
     lat = {n: read_npy(os.path.join(a.latents, f"{n}_latents.npy"))[order] for n in ("current", "future", "imagined")}
@@ -144,6 +168,9 @@ def latent_probes(a, d, rows, te, ep, hist, task, chunk, fut, cur, lo, hi, rng):
     to_cm = 100 * (hi[:3] - lo[:3]) / 2
     sdim = cur.shape[1]
     fut_xyz = np.hstack([fut[:, :3], fut[:, sdim:sdim + 3]])
+    if a.residual_only:
+        residual_probe(a, lat, hist, task, ep, order, rng)
+        return
 
     def readout(name, x, y, per):
         ftr, fte = relu_features(x[~te], x[te], a.width, rng)
@@ -163,14 +190,95 @@ def latent_probes(a, d, rows, te, ep, hist, task, chunk, fut, cur, lo, hi, rng):
 
     print("\nChunk from history + task + ... (held-out MSE)")
     print("| features | linear (ridge) | random ReLU features |\n|---|---|---|")
+    # The current frame's rows are the control: the world model imagines from the current
+    # frames, so its future adds information only where it beats them.
     for name, x in [("nothing more", np.hstack([hist, task])),
                     ("recorded future: codec latent", np.hstack([hist, task, lat["future"]])),
-                    ("imagined future latent", np.hstack([hist, task, lat["imagined"]]))]:
+                    ("imagined future latent", np.hstack([hist, task, lat["imagined"]])),
+                    ("current frame: codec latent", np.hstack([hist, task, lat["current"]])),
+                    ("current frame + imagined future", np.hstack([hist, task, lat["current"], lat["imagined"]])),
+                    ("current frame + recorded future", np.hstack([hist, task, lat["current"], lat["future"]]))]:
         lin = ((ridge_cv(x[~te], chunk[~te], x[te], ep[~te], rng) - chunk[te]) ** 2).mean()
         ftr, fte = relu_features(x[~te], x[te], a.width, rng)
         nl = ((ridge_cv(ftr, chunk[~te], fte, ep[~te], rng) - chunk[te]) ** 2).mean()
         print(f"| {name} | {lin:.5f} | {nl:.5f} |")
+    residual_probe(a, lat, hist, task, ep, order, rng)
 
+
+def pca(x, dim):
+    """The leading `dim` principal components of x (fitted on x itself: no labels are used)."""
+    xc = x - x.mean(0)
+    if xc.shape[1] <= dim:
+        return xc
+    _, _, vt = np.linalg.svd(xc, full_matrices=False)
+    return xc @ vt[:dim].T
+
+
+def episode_cv(x, y, e, fit, folds, rng):
+    """Held-out-by-episode predictions of y from x: each fold of episodes predicted by `fit`
+    trained on the others."""
+    split = np.array_split(rng.permutation(np.unique(e)), min(folds, len(np.unique(e))))
+    pred = np.zeros_like(y)
+    for f in split:
+        t = np.isin(e, f)
+        pred[t] = fit(x[~t], y[~t], x[t], e[~t])
+    return pred
+
+
+def residual_probe(a, lat, hist, task, ep, order, rng, folds=5):
+    """Does a future hold what the policy misses? With a policy's chunks in the dump (`pearl
+    wm-eval --policy CKPT --dump-latents DIR`): on the episodes the policy never trained on
+    (`held_out.npy`), a linear correction of its residual (recorded - policy chunk, normalised
+    units) from each feature set, cross-validated by episode, the ridge penalty chosen by an
+    inner leave-episodes-out split (so "no correction" is always within reach). Latents enter as
+    their leading principal components (`--residual-pca`): a few hundred held-out rows cannot fit
+    thousands of latent values. A correction from what the policy already sees (history, task,
+    current frame) measures what it leaves unread; one from the imagined future beyond that is
+    what the refinement could add."""
+    path = os.path.join(a.latents, "policy_chunks.npy")
+    if not os.path.exists(path):
+        return
+    pol = read_npy(path)[order]
+    rec = read_npy(os.path.join(a.latents, "action_chunks.npy"))[order]
+    held = read_npy(os.path.join(a.latents, "held_out.npy"))[order] == 1
+    if held.sum() == 0:
+        raise SystemExit(f"{a.latents}: no held-out rows (held_out.npy)")
+    r, e = (rec - pol)[held], ep[held]
+    r_train = (rec - pol)[~held]
+    lams = np.logspace(-1, 6, 15)
+
+    def fit(xtr, ytr, xte, etr):
+        inner = [((episode_cv(xtr, ytr, etr, lambda p, q, s, _: ridge(p, q, s, lam), folds,
+                              np.random.default_rng(0)) - ytr) ** 2).mean() for lam in lams]
+        return ridge(xtr, ytr, xte, lams[int(np.argmin(inner))])
+
+    n_ep = len(np.unique(e))
+    print(f"\nThe policy's held-out residual, corrected linearly from ... ({held.sum()} rows of "
+          f"{n_ep} held-out episodes, {min(folds, n_ep)}-fold by episode; latents as "
+          f"{a.residual_pca} principal components; normalised units)")
+    # With the training episodes in the dump too, a second column fits the correction on their
+    # residuals (many more rows; the policy fits them better than held-out ones) and scores it on
+    # all held-out rows.
+    train_fit = len(r_train) > 0
+    print("| correction from | action MSE | change | fitted on the training episodes | change |\n"
+          "|---|---|---|---|---|" if train_fit else "| correction from | action MSE | change |\n|---|---|---|")
+    base = (r ** 2).mean()
+    print(f"| nothing: the policy as it is | {base:.5f} | |" + (f" {base:.5f} | |" if train_fit else ""))
+    z = lambda x: (x - x.mean(0)) / (x.std(0) + 1e-6)  # noqa: E731
+    pc = {n: z(pca(v, a.residual_pca)) for n, v in lat.items()}
+    seen = z(np.hstack([hist, task]))
+    for name, x in [("a constant (the mean residual)", np.zeros((len(pol), 1))),
+                    ("history + task", seen),
+                    ("history + task + current frame latent", np.hstack([seen, pc["current"]])),
+                    ("history + task + imagined future latent", np.hstack([seen, pc["imagined"]])),
+                    ("history + task + current + imagined", np.hstack([seen, pc["current"], pc["imagined"]])),
+                    ("history + task + recorded future latent", np.hstack([seen, pc["future"]]))]:
+        m = ((r - episode_cv(x[held], r, e, fit, folds, rng)) ** 2).mean()
+        row = f"| {name} | {m:.5f} | {100 * (m / base - 1):+.1f} % |"
+        if train_fit:
+            mt = ((r - fit(x[~held], r_train, x[held], ep[~held])) ** 2).mean()
+            row += f" {mt:.5f} | {100 * (mt / base - 1):+.1f} % |"
+        print(row)
 
 if __name__ == "__main__":
     main()

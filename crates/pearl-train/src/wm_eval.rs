@@ -342,6 +342,8 @@ pub struct WmEvalRun {
     pub out: Option<std::path::PathBuf>,
     /// Also write the latents of every dataset row here (`crate::wm_latents`).
     pub dump_latents: Option<std::path::PathBuf>,
+    /// Dump only the held-out episodes' rows.
+    pub dump_held_out: bool,
     /// Where the world model (and the policy) run.
     pub device: candle_core::Device,
 }
@@ -389,10 +391,14 @@ pub fn run(r: &WmEvalRun) -> anyhow::Result<WmEvalReport> {
     if let Some(dir) = &r.dump_latents {
         let d = crate::wm_latents::dump_latents(
             &uwm,
+            policy.as_ref(),
             &data,
             &r.dataset,
-            r.eval.batch_size,
-            r.eval.seed,
+            &crate::wm_latents::DumpOptions {
+                batch_size: r.eval.batch_size,
+                seed: r.eval.seed,
+                held_out_only: r.dump_held_out,
+            },
             dir,
             &dev,
         )?;

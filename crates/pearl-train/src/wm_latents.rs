@@ -1,4 +1,5 @@
-//! `pearl wm-eval --dump-latents DIR`: the world model's latents of every dataset row, as
+//! `pearl wm-eval --dump-latents DIR`: the world model's latents of every dataset row (or of the
+//! held-out episodes' rows, `--dump-held-out`), as
 //! NumPy arrays, for probes outside the policy (`scripts/future_information.py --latents`).
 //!
 //! The question they answer: does the codec's latent of a frame still hold what the policy
@@ -13,12 +14,20 @@
 //! * `imagined_latents.npy`: the world model's imagination of them from the real window, with
 //!   the rollout the policy uses (a seeded template per batch), same shape;
 //! * `episode_index.npy`, `frame_index.npy` (within the episode), `index.npy` (the dataset
-//!   row): `(N,)` float32, to join with the dataset's rows;
+//!   row): `(N,)` float32, to join with the dataset's rows; `held_out.npy`: 1 for the rows of
+//!   the episodes the seeded split holds out (a policy trained with the same `--seed` never
+//!   trained on them), else 0;
+//! * with a policy (`pearl wm-eval --policy CKPT --dump-latents DIR`): `policy_chunks.npy`, the
+//!   policy's action chunk for the row (its own K, plan noise and rollout template seeded per
+//!   batch, normalised units) and `action_chunks.npy`, the recorded chunk it is trained on, both
+//!   `(N, H * D)`: a probe fits the policy's residual from the latents, which says whether a
+//!   future holds what this policy does not already get from its observation;
 //! * `latents.json`: shapes, the world model's latent layout, the dataset.
 
 use std::path::Path;
 
 use candle_core::{DType, Tensor};
+use pearl_model::{ForwardOptions, PearlPolicy};
 use pearl_nn::rng::Rng;
 use pearl_world_model::{LatentWorldModel, SmallVae, Uwm};
 use serde::Serialize;
@@ -35,6 +44,8 @@ pub struct LatentDump {
     pub future_dim: usize,
     pub seed: u64,
     pub dataset: String,
+    /// `H * D` of `policy_chunks.npy` / `action_chunks.npy`; 0 without a policy.
+    pub chunk_dim: usize,
 }
 
 fn flatten(t: &Tensor) -> anyhow::Result<Vec<f32>> {
@@ -46,20 +57,36 @@ fn write_npy(path: &Path, shape: &[usize], data: &[f32]) -> anyhow::Result<()> {
     pearl_nn::io::write_bytes_atomic(path, &bytes)
 }
 
-/// Encode, imagine and write the latents of every row of `data` into `dir`.
+/// How [`dump_latents`] runs.
+#[derive(Clone, Debug)]
+pub struct DumpOptions {
+    pub batch_size: usize,
+    /// Seeds the rollout templates and the policy's draws, per batch.
+    pub seed: u64,
+    /// Only the rows of the held-out episodes (all the policy-residual probe reads).
+    pub held_out_only: bool,
+}
+
+/// Encode, imagine and write the latents of the rows of `data` into `dir` (with `policy`, its
+/// chunks and the recorded ones too).
 pub fn dump_latents(
     uwm: &Uwm<SmallVae>,
+    policy: Option<&PearlPolicy>,
     data: &DataSetup,
     dataset: &Path,
-    batch_size: usize,
-    seed: u64,
+    o: &DumpOptions,
     dir: &Path,
     dev: &candle_core::Device,
 ) -> anyhow::Result<LatentDump> {
+    let (batch_size, seed) = (o.batch_size, o.seed);
     // The first dataset's rows only: (episode, frame) identifies a row within one dataset.
     let n_first = data.ds.num_frames();
-    let mut rows: Vec<usize> = data
-        .train_rows
+    let train: &[usize] = if o.held_out_only {
+        &[]
+    } else {
+        &data.train_rows
+    };
+    let mut rows: Vec<usize> = train
         .iter()
         .chain(&data.val_rows)
         .copied()
@@ -74,6 +101,7 @@ pub fn dump_latents(
     let shape = uwm.latent_shape();
     let [views, _, frames, _, _] = shape;
     let (mut cur, mut fut, mut img, mut eps, mut frs) = (vec![], vec![], vec![], vec![], vec![]);
+    let (mut pol, mut act) = (vec![], vec![]);
     let mut bar = crate::progress::TrainProgress::new(rows.len() as u64, 0);
     let mut done = 0u64;
     for (bi, chunk) in rows.chunks(batch_size.max(1)).enumerate() {
@@ -99,6 +127,17 @@ pub fn dump_latents(
         let mut rng = Rng::derive(seed, &format!("wm-latents/{bi}"));
         let noise = uwm.rollout_noise(bsz, &mut rng)?;
         img.extend(flatten(&uwm.imagine(&cond, &noise, false)?)?);
+        if let Some(p) = policy {
+            let input = crate::stages::sft::policy_input(&b, DType::F32, data.bos_id, data.pad_id)?;
+            let mut pr = Rng::derive(seed, &format!("wm-latents/policy/{bi}"));
+            let opts = ForwardOptions {
+                k: p.config().refine.k,
+                train: false,
+                plan_noise: true,
+            };
+            pol.extend(flatten(&p.forward(&input, opts, &mut pr)?.actions)?);
+            act.extend(flatten(&b.actions)?);
+        }
         let before = done;
         done += bsz as u64;
         bar.update_with(done, bsz, "rows encoded and imagined");
@@ -121,6 +160,17 @@ pub fn dump_latents(
     write_npy(&dir.join("frame_index.npy"), &[n], &frs)?;
     let index: Vec<f32> = rows.iter().map(|&r| r as f32).collect();
     write_npy(&dir.join("index.npy"), &[n], &index)?;
+    let val: std::collections::HashSet<usize> = data.val_rows.iter().copied().collect();
+    let held: Vec<f32> = rows
+        .iter()
+        .map(|r| f32::from(u8::from(val.contains(r))))
+        .collect();
+    write_npy(&dir.join("held_out.npy"), &[n], &held)?;
+    let chunk_dim = pol.len() / n;
+    if policy.is_some() {
+        write_npy(&dir.join("policy_chunks.npy"), &[n, chunk_dim], &pol)?;
+        write_npy(&dir.join("action_chunks.npy"), &[n, chunk_dim], &act)?;
+    }
     let rep = LatentDump {
         rows: n,
         latent_shape: shape,
@@ -128,6 +178,7 @@ pub fn dump_latents(
         future_dim: fd,
         seed,
         dataset: dataset.display().to_string(),
+        chunk_dim,
     };
     pearl_nn::io::write_json_atomic(&dir.join("latents.json"), &rep)?;
     Ok(rep)

@@ -8,8 +8,9 @@ use candle_core::{DType, Device, Tensor};
 use pearl_data::{DatasetWriter, FeatureInfo, Frame, FrameValue, WriterConfig};
 use pearl_nn::rng::Rng;
 use pearl_train::stages::data::setup;
-use pearl_train::stages::runner::{self, checkpoint_dir, Optimisation};
+use pearl_train::stages::runner::{self, checkpoint_dir, Optimisation, Stage};
 use pearl_train::stages::sft::SftStage;
+use pearl_train::stages::world_model::{WmStart, WorldModelStage};
 use pearl_train::stages::StageArgs;
 use pearl_train::{AdamWConfig, LrSchedule};
 
@@ -296,8 +297,7 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     let mut w = args(&data, &tmp.path().join("wm"), 2);
     w.extra_datasets = vec![other];
     let wd = setup(&w, &w.out)?;
-    let wm =
-        pearl_train::stages::world_model::WorldModelStage::new(&wd.cfg, &a.out, 0, &Device::Cpu)?;
+    let wm = WorldModelStage::new(&wd.cfg, WmStart::Vae(&a.out), 0, &Device::Cpu)?;
     match &wm.world_model().config().codec {
         pearl_world_model::CodecConfig::Small(c) => {
             assert_eq!(
@@ -311,6 +311,23 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     assert!(checkpoint_dir(&w.out)
         .join("world_model.safetensors")
         .exists());
+
+    // Post-training (`train-wm --init`) starts from every trained weight, whatever its seed.
+    let post = WorldModelStage::new(&wd.cfg, WmStart::WorldModel(&w.out), 7, &Device::Cpu)?;
+    let trained = wm.store().trainable_tensors();
+    let started = post.store().trainable_tensors();
+    assert_eq!(trained.len(), started.len());
+    for (n, t) in &trained {
+        let u = started
+            .get(n)
+            .ok_or_else(|| anyhow::anyhow!("{n} missing"))?;
+        let d = (t - u)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert_eq!(d, 0.0, "{n} not loaded from the trained world model");
+    }
+    assert_eq!(
+        post.world_model().config().codec,
+        wm.world_model().config().codec
+    );
 
     // `pearl wm-eval`'s report on the held-out episodes of the fixture.
     let ec = pearl_train::wm_eval::WmEvalConfig {
@@ -354,15 +371,28 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     }
 
     // `--dump-latents`: every row of the first dataset, joinable by (episode, frame), seeded.
+    let opts = |held_out_only| pearl_train::wm_latents::DumpOptions {
+        batch_size: 4,
+        seed: 0,
+        held_out_only,
+    };
     let dump = |dir: &Path| {
-        pearl_train::wm_latents::dump_latents(wm.world_model(), &wd, &data, 4, 0, dir, &Device::Cpu)
+        pearl_train::wm_latents::dump_latents(
+            wm.world_model(),
+            None,
+            &wd,
+            &data,
+            &opts(false),
+            dir,
+            &Device::Cpu,
+        )
     };
     let d = dump(&tmp.path().join("latents"))?;
     assert_eq!(d.rows, wd.ds.num_frames());
-    let [v, c, f, h, w] = d.latent_shape;
+    let [v, c, f, h, lw] = d.latent_shape;
     assert_eq!(
         (d.current_dim, d.future_dim),
-        (v * c * h * w, v * c * f * h * w)
+        (v * c * h * lw, v * c * f * h * lw)
     );
     let read = |dir: &Path, name: &str| -> anyhow::Result<Vec<f32>> {
         match pearl_rl::npy::decode(&std::fs::read(dir.join(name))?)?.data {
@@ -387,6 +417,11 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     keys.sort_unstable();
     keys.dedup();
     assert_eq!(keys.len(), d.rows, "each (episode, frame) once");
+    let held = read(&dir, "held_out.npy")?;
+    let n_val = wd.val_rows.iter().filter(|&&r| r < d.rows).count();
+    assert!(n_val > 0);
+    assert_eq!(held.iter().filter(|&&h| h == 1.0).count(), n_val);
+    assert!(held.iter().all(|&h| h == 0.0 || h == 1.0));
     let index = read(&dir, "index.npy")?;
     assert!(index.iter().enumerate().all(|(i, &r)| r as usize == i));
     assert_eq!(
@@ -398,6 +433,56 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
         read(&tmp.path().join("again"), "imagined_latents.npy")?,
         imag
     );
+
+    // With a policy: its chunks beside the recorded ones, seeded, the latents undisturbed.
+    let mut pc = wd.cfg.clone();
+    pc.world_model = wm.world_model().config().clone();
+    pc.refine.k = 1;
+    let sft = SftStage::new(
+        &pc,
+        Some(checkpoint_dir(&w.out).join("world_model.safetensors")),
+        0,
+        &w.out,
+        wd.bos_id,
+        wd.pad_id,
+        DType::F32,
+        &Device::Cpu,
+    )?;
+    let with_policy = |dir: &Path, held_out_only: bool| {
+        pearl_train::wm_latents::dump_latents(
+            wm.world_model(),
+            Some(sft.policy()),
+            &wd,
+            &data,
+            &opts(held_out_only),
+            dir,
+            &Device::Cpu,
+        )
+    };
+    let pd = with_policy(&tmp.path().join("policy"), false)?;
+    assert_eq!(d.chunk_dim, 0);
+    assert!(pd.chunk_dim > 0 && pd.chunk_dim % pc.action_head.horizon == 0);
+    let pdir = tmp.path().join("policy");
+    let chunks = read(&pdir, "policy_chunks.npy")?;
+    let recorded = read(&pdir, "action_chunks.npy")?;
+    assert_eq!(chunks.len(), d.rows * pd.chunk_dim);
+    assert_eq!(recorded.len(), chunks.len());
+    assert!(chunks.iter().chain(&recorded).all(|x| x.is_finite()));
+    assert_ne!(
+        chunks, recorded,
+        "an untrained policy does not act as the recording"
+    );
+    assert_eq!(read(&pdir, "imagined_latents.npy")?, imag);
+    with_policy(&tmp.path().join("policy_again"), false)?;
+    assert_eq!(
+        read(&tmp.path().join("policy_again"), "policy_chunks.npy")?,
+        chunks
+    );
+    // `--dump-held-out`: the held-out rows alone.
+    let hd = with_policy(&tmp.path().join("held"), true)?;
+    assert_eq!(hd.rows, n_val);
+    let held_only = read(&tmp.path().join("held"), "held_out.npy")?;
+    assert!(held_only.len() == n_val && held_only.iter().all(|&h| h == 1.0));
     Ok(())
 }
 

@@ -59,8 +59,13 @@ pub struct TrainWmArgs {
     #[command(flatten)]
     pub common: CommonArgs,
     /// The `train-vae` run whose VAE the world model builds on.
-    #[arg(long)]
-    pub vae: PathBuf,
+    #[arg(long, required_unless_present = "init")]
+    pub vae: Option<PathBuf>,
+    /// Post-train a finished `train-wm` run's world model on these datasets instead (paper
+    /// Sec. 4.1: UWM post-trained on action-free video): its weights, config and VAE, a fresh
+    /// optimiser and schedule.
+    #[arg(long, conflicts_with = "vae")]
+    pub init: Option<PathBuf>,
 }
 
 #[derive(Args)]
@@ -181,11 +186,14 @@ pub fn run_vae(x: TrainVaeArgs) -> anyhow::Result<()> {
 
 pub fn run_wm(x: TrainWmArgs) -> anyhow::Result<()> {
     let a = x.common.stage_args()?;
-    let sheet = pearl_train::stages::world_model::train(
-        &a,
-        &x.vae,
-        x.common.world_model_config.as_deref(),
-    )?;
+    use pearl_train::stages::world_model::WmStart;
+    let start = match (&x.init, &x.vae) {
+        (Some(run), _) => WmStart::WorldModel(run),
+        (None, Some(vae)) => WmStart::Vae(vae),
+        (None, None) => anyhow::bail!("give --vae RUN or --init RUN"),
+    };
+    let sheet =
+        pearl_train::stages::world_model::train(&a, start, x.common.world_model_config.as_deref())?;
     eprintln!("imagination: {}", sheet.display());
     finish(&a.out)
 }

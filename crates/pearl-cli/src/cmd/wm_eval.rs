@@ -31,10 +31,14 @@ pub struct WmEvalArgs {
     #[arg(long)]
     pub out: Option<PathBuf>,
     /// Also write the codec's and the world model's latents of every dataset row here, as
-    /// NumPy arrays (current frame, recorded future, imagined future; for
-    /// `scripts/future_information.py --latents`).
+    /// NumPy arrays (current frame, recorded future, imagined future; with `--policy`, its
+    /// chunks and the recorded ones; for `scripts/future_information.py --latents`).
     #[arg(long)]
     pub dump_latents: Option<PathBuf>,
+    /// With `--dump-latents`: only the rows of the held-out episodes (with `--policy`, all that
+    /// the policy-residual probe of `scripts/future_information.py --residual-only` reads).
+    #[arg(long, requires = "dump_latents")]
+    pub dump_held_out: bool,
     /// Print the report as JSON.
     #[arg(long)]
     pub json: bool,
@@ -55,6 +59,7 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
         },
         out: a.out,
         dump_latents: a.dump_latents,
+        dump_held_out: a.dump_held_out,
         device: a.device.device()?,
     };
     let report = pearl_train::wm_eval::run(&r)?;

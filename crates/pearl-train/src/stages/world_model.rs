@@ -56,28 +56,61 @@ pub fn load_world_model(
     Ok((cfg, uwm))
 }
 
+/// Where `pearl train-wm` starts.
+#[derive(Clone, Copy, Debug)]
+pub enum WmStart<'a> {
+    /// A `train-vae` run: its VAE frozen, the condition encoder and DiT from the seed.
+    Vae(&'a Path),
+    /// A finished `train-wm` run, post-trained (paper Sec. 4.1: UWM is post-trained on
+    /// action-free video): every weight and the whole world-model config loaded from it, the
+    /// VAE still frozen, a fresh optimiser and LR schedule from step 0.
+    WorldModel(&'a Path),
+}
+
 impl WorldModelStage {
-    /// `vae_run`: the `train-vae` run whose VAE stays frozen here.
+    /// `start`: the VAE run to build on, or the world model to post-train.
     pub fn new(
         cfg: &PearlConfig,
-        vae_run: &Path,
+        start: WmStart<'_>,
         seed: u64,
         dev: &candle_core::Device,
     ) -> anyhow::Result<Self> {
         let store = ParamStore::new(seed, |n| {
             n.starts_with("world_model.") && !n.starts_with(VAE_PREFIX)
         });
-        store.load_safetensors(&stage_file(vae_run, VAE_FILE)?, "", dev)?;
-        // The codec (widths, calibrated latent scale) is the VAE run's, whatever the preset says.
         let mut cfg = cfg.clone();
-        cfg.world_model.codec = pearl_model::checkpoint::read_config(&checkpoint_dir(vae_run))?
-            .world_model
-            .codec;
+        let (source, must_load) = match start {
+            WmStart::Vae(run) => {
+                store.load_safetensors(&stage_file(run, VAE_FILE)?, "", dev)?;
+                // The codec (widths, calibrated latent scale) is the VAE run's, whatever the
+                // preset says.
+                cfg.world_model.codec = pearl_model::checkpoint::read_config(&checkpoint_dir(run))?
+                    .world_model
+                    .codec;
+                (run, VAE_PREFIX)
+            }
+            WmStart::WorldModel(run) => {
+                store.load_safetensors(&stage_file(run, WORLD_MODEL_FILE)?, "", dev)?;
+                let w = pearl_model::checkpoint::read_config(&checkpoint_dir(run))?.world_model;
+                if w.action_dim != cfg.world_model.action_dim {
+                    anyhow::bail!(
+                        "{}: its world model was trained for {}-dimensional actions, the dataset \
+                         has {}",
+                        run.display(),
+                        w.action_dim,
+                        cfg.world_model.action_dim
+                    );
+                }
+                cfg.world_model = w;
+                cfg.validate()?;
+                (run, "world_model.")
+            }
+        };
         let uwm = Uwm::small(
             &cfg.world_model,
             store.vb(DType::F32, dev).pp("world_model"),
         )?;
-        store.require_loaded(|n| n.starts_with(VAE_PREFIX), "the VAE checkpoint")?;
+        store.require_loaded(|n| n.starts_with(must_load), &source.display().to_string())?;
         Ok(Self { store, uwm, cfg })
     }
 
@@ -147,16 +180,25 @@ pub fn imagination_sheet(
     Ok(path)
 }
 
-/// `pearl train-wm`: the world model over the frozen VAE of the `train-vae` run `vae_run`, on
-/// `args`' datasets (the world-model section replaced by the `UwmConfig` JSON at
-/// `world_model_config`, if any); returns the path of [`imagination_sheet`].
+/// `pearl train-wm`: the world model from `start` (over the frozen VAE of a `train-vae` run, or
+/// post-training a finished world model), on `args`' datasets (the world-model section replaced
+/// by the `UwmConfig` JSON at `world_model_config`, if any, when starting from a VAE); returns
+/// the path of [`imagination_sheet`].
 pub fn train(
     args: &super::StageArgs,
-    vae_run: &Path,
+    start: WmStart<'_>,
     world_model_config: Option<&Path>,
 ) -> anyhow::Result<PathBuf> {
+    if let (WmStart::WorldModel(run), Some(c)) = (start, world_model_config) {
+        anyhow::bail!(
+            "--world-model-config {} cannot reshape the world model post-trained from {}: its \
+             config is the one it was trained with",
+            c.display(),
+            run.display()
+        );
+    }
     let data = super::data::setup_with_world_model(args, world_model_config)?;
-    let stage = WorldModelStage::new(&data.cfg, vae_run, args.seed, &args.device)?;
+    let stage = WorldModelStage::new(&data.cfg, start, args.seed, &args.device)?;
     super::runner::run(
         &stage,
         &data,
