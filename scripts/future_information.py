@@ -106,9 +106,20 @@ def main():
     d = load(a.dataset)
     hist, fut, task, chunk, ep, rows, (lo, hi), cur = features(d, a.history, a.horizon)
     eps = np.unique(ep)
-    held = rng.choice(eps, size=max(1, len(eps) // 10), replace=False)
+    split = a.latents and os.path.exists(os.path.join(a.latents, "held_out.npy"))
+    if split:
+        # The dump's split (pearl's seeded one, as the world model and the policy were trained):
+        # a world model imagines the episodes it trained on from memory, so only these are fair.
+        h = read_npy(os.path.join(a.latents, "held_out.npy")) == 1
+        held = np.unique(read_npy(os.path.join(a.latents, "episode_index.npy"))[h]).astype(ep.dtype)
+    else:
+        held = rng.choice(eps, size=max(1, len(eps) // 10), replace=False)
+        if a.latents:
+            print(f"warning: {a.latents} has no held_out.npy (an older dump): the held-out episodes are "
+                  "drawn here and the world model may have trained on them")
     te = np.isin(ep, held)
-    print(f"{len(chunk)} frames, {len(eps)} episodes, {len(held)} held out; "
+    source = "the dump's split" if split else "drawn by --seed"
+    print(f"{len(chunk)} frames, {len(eps)} episodes, {len(held)} held out ({source}); "
           f"chunk variance {chunk[te].var():.5f}")
     sets = {
         "history + task": np.hstack([hist, task]),
