@@ -35,7 +35,8 @@ pub struct BenchSpec {
     pub device: Device,
 }
 
-/// Milliseconds per stage of one query, or (in [`QueryTiming::share`]) percent of the total.
+/// Milliseconds per stage of one query, percent of the total ([`QueryTiming::share`]), or
+/// GFLOP ([`QueryTiming::gflop`]).
 #[derive(Default, Clone, Copy, Debug, PartialEq)]
 pub struct StageTimes {
     pub backbone: f64,
@@ -77,6 +78,9 @@ pub struct QueryTiming {
     pub p90_ms: f64,
     /// Percent of the summed time of the timed queries in each stage.
     pub share: StageTimes,
+    /// GFLOP of one query's matrix products per stage, as the fused kernels count them
+    /// (`pearl_nn::fused::flops`; products candle evaluates itself are not counted).
+    pub gflop: StageTimes,
 }
 
 impl QueryTiming {
@@ -147,46 +151,67 @@ fn check_precision(dtype: DType) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// One inference query, timed per stage (same computation as `PearlPolicy::forward`).
+/// Milliseconds and counted GFLOP of one stage of a query.
+struct Meter {
+    t: Instant,
+    flops: u64,
+}
+
+impl Meter {
+    fn start() -> Self {
+        Self {
+            t: Instant::now(),
+            flops: pearl_nn::fused::flops::gemm_flops(),
+        }
+    }
+    /// Add the time and operations since [`Meter::start`] to `(ms, gflop)`.
+    fn stop(self, (ms, gflop): (&mut f64, &mut f64)) {
+        *ms += self.t.elapsed().as_secs_f64() * 1e3;
+        *gflop += (pearl_nn::fused::flops::gemm_flops() - self.flops) as f64 * 1e-9;
+    }
+}
+
+/// One inference query, timed per stage (same computation as `PearlPolicy::forward`):
+/// (milliseconds, GFLOP) per stage.
 fn timed_query(
     policy: &PearlPolicy,
     input: &PolicyInput,
     k: usize,
     rng: &mut Rng,
-) -> anyhow::Result<StageTimes> {
-    let mut s = StageTimes::default();
-    let t = Instant::now();
+) -> anyhow::Result<(StageTimes, StageTimes)> {
+    let (mut s, mut f) = (StageTimes::default(), StageTimes::default());
+    let t = Meter::start();
     let (z_vis, z_tilde0) = policy.encode(input, false)?;
     let loop_ = policy.refinement();
     let eps = rng.randn(z_tilde0.shape(), z_tilde0.dtype(), z_tilde0.device())?;
     let mut z = loop_.schedule.init_plan(&z_tilde0, &eps)?;
     sync(&z)?;
-    s.backbone = ms(t);
-    let t = Instant::now();
+    t.stop((&mut s.backbone, &mut f.backbone));
+    let t = Meter::start();
     let q_anchor = loop_.composer.anchor(&z_vis, false)?;
     let noise = policy.rollout_noise(z.dim(0)?, rng, z_vis.dtype())?;
-    s.refine += ms(t);
+    t.stop((&mut s.refine, &mut f.refine));
     let wm = policy.world_model().as_ref();
     for r in 0..k {
-        let t = Instant::now();
+        let t = Meter::start();
         let q = loop_.composer.query(&q_anchor, &z, r, false)?;
-        s.refine += ms(t);
-        let t = Instant::now();
+        t.stop((&mut s.refine, &mut f.refine));
+        let t = Meter::start();
         let o = loop_.imagine(wm, &q, &noise, false)?;
         sync(&o)?;
-        s.world_model += ms(t);
-        let t = Instant::now();
+        t.stop((&mut s.world_model, &mut f.world_model));
+        let t = Meter::start();
         let summary = loop_.summarize(&o, false)?;
         let delta = loop_.residual(&z_vis, &z, &summary, r, false)?;
         z = loop_.schedule.write_back_update(&z, &delta, r)?;
         sync(&z)?;
-        s.refine += ms(t);
+        t.stop((&mut s.refine, &mut f.refine));
     }
-    let t = Instant::now();
+    let t = Meter::start();
     let a = policy.action_head().forward_t(&z, false)?;
     sync(&a)?;
-    s.head = ms(t);
-    Ok(s)
+    t.stop((&mut s.head, &mut f.head));
+    Ok((s, f))
 }
 
 /// Query latency of `model` (built for `cfg`, weights in `dtype`) with `k` rounds on batches of
@@ -210,10 +235,12 @@ fn query_timing(
     }
     let mut lat = vec![];
     let mut tot = StageTimes::default();
+    let mut gflop = StageTimes::default();
     for _ in 0..iters.max(1) {
-        let s = timed_query(model, &input, k, &mut rng)?;
+        let (s, f) = timed_query(model, &input, k, &mut rng)?;
         lat.push(s.total());
         tot.add(&s);
+        gflop = f;
     }
     Ok(QueryTiming {
         k,
@@ -222,6 +249,7 @@ fn query_timing(
         median_ms: quantile(&mut lat, 0.5),
         p90_ms: quantile(&mut lat, 0.9),
         share: tot.percent(),
+        gflop,
     })
 }
 
@@ -392,6 +420,7 @@ mod tests {
             median_ms: 4.0,
             p90_ms: 5.0,
             share: s,
+            gflop: StageTimes::default(),
         };
         assert_eq!(q.throughput_hz(), 2000.0);
     }

@@ -1113,3 +1113,102 @@ fn no_augment_trains_on_the_evaluation_preprocessing() -> anyhow::Result<()> {
     }
     Ok(())
 }
+
+/// `pearl train --init RUN --k 2` from a K = 0 run: every policy weight starts at the run's
+/// (the frozen LoRA base drawn from that run's seed, whatever this run's seed is), the new
+/// checkpoint keeps the run's architecture with the new K, and options that would reshape the
+/// policy or another dataset's statistics are refused.
+#[test]
+fn sft_starts_from_a_finished_run_with_init() -> anyhow::Result<()> {
+    use pearl_train::stages::sft::{train, SftOptions};
+    let (tmp, data) = fresh_dataset()?;
+    let base = tmp.path().join("k0");
+    let mut a = args(&data, &base, 2);
+    a.seed = 3;
+    let o0 = SftOptions {
+        allow_untrained_wm: true,
+        k: Some(0),
+        train_backbone: Some(false),
+        proprio_history: Some(2),
+        ..SftOptions::default()
+    };
+    train(&a, &o0)?;
+    let init_cfg = pearl_model::checkpoint::read_config(&checkpoint_dir(&base))?;
+    let mut cfg = init_cfg.clone();
+    cfg.refine.k = 2;
+
+    let out = tmp.path().join("k2");
+    let mut b = args(&data, &out, 1);
+    b.seed = 7;
+    let d = setup(&b, &out)?;
+    let build = |init: Option<(std::path::PathBuf, u64)>, seed: u64| {
+        SftStage::with_init(
+            &cfg,
+            None,
+            init,
+            seed,
+            &out,
+            d.bos_id,
+            d.pad_id,
+            DType::F32,
+            &b.device,
+        )
+    };
+    let started = build(
+        Some((checkpoint_dir(&base).join("model.safetensors"), 3)),
+        7,
+    )?;
+    let trainable: Snap = started.store().trainable_tensors();
+    assert_eq!(max_diff(&trainable, &weights(&base)?)?, 0.0);
+    let frozen = |s: &SftStage| -> Snap {
+        s.store()
+            .frozen()
+            .into_iter()
+            .filter(|(k, _)| pearl_model::params::is_backbone(k))
+            .collect()
+    };
+    let base_frozen = frozen(&build(None, 3)?);
+    assert!(!base_frozen.is_empty());
+    assert_eq!(max_diff(&frozen(&started), &base_frozen)?, 0.0);
+    assert!(max_diff(&frozen(&build(None, 7)?), &base_frozen)? > 0.0);
+
+    let o = SftOptions {
+        allow_untrained_wm: true,
+        k: Some(2),
+        init: Some(base.clone()),
+        ..SftOptions::default()
+    };
+    train(&b, &o)?;
+    let trained = pearl_model::checkpoint::read_config(&checkpoint_dir(&out))?;
+    assert_eq!(trained.refine.k, 2);
+    assert_eq!(trained.proprio.history, 2);
+    assert!(!trained.training.train_backbone);
+
+    let h = SftOptions {
+        horizon: Some(4),
+        ..o.clone()
+    };
+    assert_sft_refused(
+        &data,
+        &tmp.path().join("h"),
+        &h,
+        "--horizon cannot be combined",
+    );
+    let other = tmp.path().join("other");
+    copy_dir(&base, &other)?;
+    let stats = checkpoint_dir(&other).join("dataset_statistics.json");
+    let mut s = std::fs::read_to_string(&stats)?;
+    s.push(' ');
+    std::fs::write(&stats, s)?;
+    let x = SftOptions {
+        init: Some(other),
+        ..o
+    };
+    assert_sft_refused(
+        &data,
+        &tmp.path().join("x"),
+        &x,
+        "differs from this dataset's",
+    );
+    Ok(())
+}

@@ -95,11 +95,11 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
         });
     }
     if !json {
-        println!("| K | H | batch | latency median (ms) | p90 (ms) | throughput (Hz) | backbone | world model | refine | head |");
-        println!("|---|---|---|---|---|---|---|---|---|---|");
+        println!("| K | H | batch | latency median (ms) | p90 (ms) | throughput (Hz) | backbone | world model | refine | head | GFLOP (backbone / world model / refine / head) |");
+        println!("|---|---|---|---|---|---|---|---|---|---|---|");
     }
     query_latencies_in(&spec, dtype, |r| {
-        let s = &r.share;
+        let (s, f) = (&r.share, &r.gflop);
         if json {
             let row = serde_json::json!({
                 "kind": "query", "preset": preset, "precision": prec,
@@ -110,12 +110,16 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
                     "backbone": s.backbone, "world_model": s.world_model,
                     "refine": s.refine, "head": s.head,
                 },
+                "gflop": {
+                    "total": f.total(), "backbone": f.backbone, "world_model": f.world_model,
+                    "refine": f.refine, "head": f.head,
+                },
             });
             println!("{row}");
             return;
         }
         println!(
-            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.0}% | {:.0}% | {:.0}% | {:.0}% |",
+            "| {} | {} | {} | {:.1} | {:.1} | {:.1} | {:.0}% | {:.0}% | {:.0}% | {:.0}% | {:.3} ({:.3} / {:.3} / {:.3} / {:.3}) |",
             r.k,
             r.horizon,
             r.batch,
@@ -125,7 +129,12 @@ pub fn run(a: BenchArgs) -> anyhow::Result<()> {
             s.backbone,
             s.world_model,
             s.refine,
-            s.head
+            s.head,
+            f.total(),
+            f.backbone,
+            f.world_model,
+            f.refine,
+            f.head
         )
     })?;
     if json {

@@ -134,6 +134,11 @@ pub struct TrainArgs {
     /// it, and the server keeps that many per session.
     #[arg(long)]
     pub proprio_history: Option<usize>,
+    /// Start from a finished `pearl train` run's policy (its weights and architecture; a fresh
+    /// optimiser and schedule), e.g. `--k 4` from a K = 0 run: the paper's SFT starts from a
+    /// trained VLA, which the small preset does not have. Same dataset required.
+    #[arg(long)]
+    pub init: Option<PathBuf>,
 }
 
 fn precision(name: &str) -> anyhow::Result<candle_core::DType> {
@@ -231,6 +236,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
         future_patch: x.future_patch,
         vision_patch: x.vision_patch,
         proprio_history: x.proprio_history,
+        init: x.init,
     };
     pearl_train::stages::sft::train(&a, &o)?;
     finish(&a.out)

@@ -80,6 +80,7 @@ pub(crate) unsafe fn gemm_into<T: Real>(
     par: gemm::Parallelism,
 ) {
     assert!(a.len() >= m * k && b.len() >= k * n && k > 0);
+    super::flops::count_gemm(m, n, k);
     // A product split over threads stays with the `gemm` crate, the direct path is serial.
     // SAFETY: as this function's contract, with the extents just asserted.
     if matches!(par, gemm::Parallelism::None)

@@ -18,6 +18,7 @@
 
 pub mod attention;
 mod fastmath;
+pub mod flops;
 pub mod gated;
 pub mod gelu;
 mod kernel;

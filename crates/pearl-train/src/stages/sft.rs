@@ -57,6 +57,10 @@ pub struct SftOptions {
     pub vision_patch: Option<usize>,
     /// Proprio states per query P (the data's history window and the encoder's input follow it).
     pub proprio_history: Option<usize>,
+    /// A finished `pearl train` run whose policy weights and architecture this run starts from
+    /// (fresh optimiser and schedule): the paper's SFT starts from a trained VLA (OpenVLA-7B),
+    /// and the small preset has none, so a K = 0 run stands in for it (docs/training.md).
+    pub init: Option<PathBuf>,
 }
 
 impl Default for SftOptions {
@@ -78,6 +82,7 @@ impl Default for SftOptions {
             lambda_align: None,
             vision_patch: None,
             proprio_history: None,
+            init: None,
         }
     }
 }
@@ -90,7 +95,20 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
         );
     }
     let mut data = super::data::setup(args, &args.out)?;
-    let mut cfg = data.cfg.clone();
+    let init = o
+        .init
+        .as_deref()
+        .map(|run| init_source(run, o, &args.out))
+        .transpose()?;
+    let mut cfg = match &init {
+        Some(InitSource { cfg: c, .. }) => {
+            // The architecture (and the horizon / history the data must follow) is the run's.
+            data.spec.horizon = c.action_head.horizon;
+            data.spec.history = c.proprio.history;
+            c.clone()
+        }
+        None => data.cfg.clone(),
+    };
     if let Some(k) = o.k {
         cfg.refine.k = k;
     }
@@ -153,9 +171,10 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
             "`pearl train` needs a trained world model (--world-model RUN_DIR from `pearl train-wm`); pass --allow-untrained-wm to train against a freshly initialised one"
         ),
     };
-    let stage = SftStage::new(
+    let stage = SftStage::with_init(
         &cfg,
         wm,
+        init.as_ref().map(|i| (i.weights.clone(), i.init_seed)),
         args.seed,
         &args.out,
         data.bos_id,
@@ -164,6 +183,60 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
         &args.device,
     )?;
     super::runner::run(&stage, &data, args, Optimisation::supervised(args, &cfg))
+}
+
+/// What `--init RUN` starts from.
+struct InitSource {
+    /// Its `model.safetensors`.
+    weights: PathBuf,
+    cfg: PearlConfig,
+    /// The seed its weights outside `model.safetensors` were drawn from (a frozen LoRA base).
+    init_seed: u64,
+}
+
+/// `--init RUN`, after checking that this run can start from it: no option that reshapes the
+/// policy, no pretrained backbone files, and the same dataset statistics and tokenizer (the
+/// weights are fitted to their normalisation and token ids).
+fn init_source(run: &Path, o: &SftOptions, artifacts: &Path) -> anyhow::Result<InitSource> {
+    let dir = checkpoint::resolve_dir(run);
+    let cfg = checkpoint::read_config(&dir)?;
+    let manifest = checkpoint::read_manifest(&dir)?;
+    if !manifest.frozen.backbone.is_empty() {
+        anyhow::bail!(
+            "--init {}: starting from a checkpoint with pretrained backbone files is not supported",
+            run.display()
+        );
+    }
+    let reshaping = [
+        ("--horizon", o.horizon.is_some()),
+        ("--proprio-history", o.proprio_history.is_some()),
+        ("--vision-patch", o.vision_patch.is_some()),
+        ("--future-patch", o.future_patch.is_some()),
+        ("--backbone", o.train_backbone.is_some()),
+    ];
+    if let Some((flag, _)) = reshaping.iter().find(|(_, set)| *set) {
+        anyhow::bail!(
+            "{flag} cannot be combined with --init {}: the run starts from that checkpoint's architecture",
+            run.display()
+        );
+    }
+    for f in [STATS_FILE, TOKENIZER_FILE] {
+        let (theirs, ours) = (dir.join(f), artifacts.join(f));
+        let read = |p: &Path| {
+            std::fs::read(p).map_err(|e| anyhow::anyhow!("cannot read {}: {e}", p.display()))
+        };
+        if read(&theirs)? != read(&ours)? {
+            anyhow::bail!(
+                "--init {}: its {f} differs from this dataset's: it was trained on other data",
+                run.display()
+            );
+        }
+    }
+    Ok(InitSource {
+        weights: dir.join(checkpoint::WEIGHTS_FILE),
+        cfg,
+        init_seed: manifest.frozen.init_seed,
+    })
 }
 
 /// Both towers' patch size (their `(image_size / patch)^2` token grids must stay equal).
@@ -257,12 +330,45 @@ impl SftStage {
         dtype: DType,
         dev: &candle_core::Device,
     ) -> anyhow::Result<Self> {
+        Self::with_init(
+            cfg,
+            world_model,
+            None,
+            seed,
+            artifacts,
+            bos_id,
+            pad_id,
+            dtype,
+            dev,
+        )
+    }
+
+    /// [`Self::new`] with every policy weight loaded from `init` = (a `model.safetensors` of
+    /// this architecture, the seed its checkpoint drew the rest from) instead of drawn from
+    /// `seed`.
+    #[allow(clippy::too_many_arguments)]
+    pub fn with_init(
+        cfg: &PearlConfig,
+        world_model: Option<PathBuf>,
+        init: Option<(PathBuf, u64)>,
+        seed: u64,
+        artifacts: &Path,
+        bos_id: u32,
+        pad_id: u32,
+        dtype: DType,
+        dev: &candle_core::Device,
+    ) -> anyhow::Result<Self> {
         if !matches!(dtype, DType::F32 | DType::BF16) {
             anyhow::bail!("training precision must be f32 or bf16, got {dtype:?}");
         }
+        // Under `init`, what its file lacks (a frozen LoRA base) is drawn as its checkpoint drew it.
+        let seed = init.as_ref().map_or(seed, |(_, s)| *s);
         let store = ParamStore::new(seed, sft_rule(cfg));
         if let Some(wm) = &world_model {
             store.load_safetensors(wm, "", dev)?;
+        }
+        if let Some((w, _)) = &init {
+            store.load_safetensors(w, "", dev)?;
         }
         // The frozen world model stays in f32 (its DDIM rollout and convolutions; candle's CPU
         // conv has no bf16 matmul); the policy runs in `dtype`.
@@ -273,6 +379,9 @@ impl SftStage {
                 |n| n.starts_with("world_model."),
                 "the world-model checkpoint",
             )?;
+        }
+        if let Some((w, _)) = &init {
+            store.require_loaded(sft_rule(cfg), &w.display().to_string())?;
         }
         let frozen = FrozenSources {
             backbone: vec![],
