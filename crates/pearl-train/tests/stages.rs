@@ -97,6 +97,7 @@ fn run_sft_in(a: &StageArgs, dtype: DType, train_backbone: bool) -> anyhow::Resu
     let stage = SftStage::new(
         &cfg,
         None,
+        None,
         a.seed,
         &a.out,
         data.bos_id,
@@ -441,6 +442,7 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     let sft = SftStage::new(
         &pc,
         Some(checkpoint_dir(&w.out).join("world_model.safetensors")),
+        None,
         0,
         &w.out,
         wd.bos_id,
@@ -1142,7 +1144,7 @@ fn sft_starts_from_a_finished_run_with_init() -> anyhow::Result<()> {
     b.seed = 7;
     let d = setup(&b, &out)?;
     let build = |init: Option<(std::path::PathBuf, u64)>, seed: u64| {
-        SftStage::with_init(
+        SftStage::new(
             &cfg,
             None,
             init,

@@ -171,7 +171,7 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
             "`pearl train` needs a trained world model (--world-model RUN_DIR from `pearl train-wm`); pass --allow-untrained-wm to train against a freshly initialised one"
         ),
     };
-    let stage = SftStage::with_init(
+    let stage = SftStage::new(
         &cfg,
         wm,
         init.as_ref().map(|i| (i.weights.clone(), i.init_seed)),
@@ -316,38 +316,13 @@ pub fn prompt_rows(b: &BatchTensors) -> candle_core::Result<Vec<Vec<u32>>> {
 
 impl SftStage {
     /// `world_model`: the `world_model.safetensors` to freeze (None only with
-    /// `--allow-untrained-wm`); `artifacts`: where `dataset_statistics.json` and `tokenizer.json`
+    /// `--allow-untrained-wm`); `init`: (a `model.safetensors` of this architecture, the seed its
+    /// checkpoint drew the rest from) to load every policy weight from instead of drawing it
+    /// from `seed` (`--init`); `artifacts`: where `dataset_statistics.json` and `tokenizer.json`
     /// were written; `dtype`: the compute precision (`F32`, or `BF16`: weights, activations and
     /// gradients in bf16, AdamW's master weights and moments and the loss in f32).
     #[allow(clippy::too_many_arguments)]
     pub fn new(
-        cfg: &PearlConfig,
-        world_model: Option<PathBuf>,
-        seed: u64,
-        artifacts: &Path,
-        bos_id: u32,
-        pad_id: u32,
-        dtype: DType,
-        dev: &candle_core::Device,
-    ) -> anyhow::Result<Self> {
-        Self::with_init(
-            cfg,
-            world_model,
-            None,
-            seed,
-            artifacts,
-            bos_id,
-            pad_id,
-            dtype,
-            dev,
-        )
-    }
-
-    /// [`Self::new`] with every policy weight loaded from `init` = (a `model.safetensors` of
-    /// this architecture, the seed its checkpoint drew the rest from) instead of drawn from
-    /// `seed`.
-    #[allow(clippy::too_many_arguments)]
-    pub fn with_init(
         cfg: &PearlConfig,
         world_model: Option<PathBuf>,
         init: Option<(PathBuf, u64)>,
