@@ -171,6 +171,15 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
             "`pearl train` needs a trained world model (--world-model RUN_DIR from `pearl train-wm`); pass --allow-untrained-wm to train against a freshly initialised one"
         ),
     };
+    if let (Some(run), Some(i)) = (&o.init, &init) {
+        tracing::info!(
+            "starting from {} ({}): K = {} (was {}), a fresh optimiser and schedule",
+            run.display(),
+            i.weights.display(),
+            cfg.refine.k,
+            i.cfg.refine.k
+        );
+    }
     let stage = SftStage::new(
         &cfg,
         wm,
