@@ -39,6 +39,12 @@ pub struct TrainingConfig {
     /// Configs written before the field existed were augmented.
     #[serde(default = "oft_augmentation")]
     pub augment: bool,
+    /// SFT updates only the refinement loop's modules (`params::is_refinement`); the backbone,
+    /// projectors and action head keep their loaded values. With `pearl train --init` from a
+    /// K = 0 run this measures what the rounds can add to a trained policy (a diagnostic; the
+    /// paper trains everything in SFT).
+    #[serde(default)]
+    pub refinement_only: bool,
 }
 
 fn oft_augmentation() -> bool {
@@ -61,6 +67,7 @@ impl TrainingConfig {
             lambda_align: 1.0,
             train_backbone: false,
             augment: true,
+            refinement_only: false,
         }
     }
 }

@@ -34,6 +34,28 @@ pub fn sft_rule(cfg: &crate::PearlConfig) -> impl Fn(&str) -> bool + Send + Sync
     move |n: &str| trainable_sft(n) || (full && is_backbone(n))
 }
 
+/// Weight-name prefixes of the refinement loop's learned modules (Sec. 3.3): the world-query
+/// composer and `P_plan`, the FutureEncoder and RefineNet.
+pub const REFINEMENT_MODULES: [&str; 4] = [
+    "composer.",
+    "plan_projector.",
+    "future_encoder.",
+    "refine_net.",
+];
+
+pub fn is_refinement(name: &str) -> bool {
+    REFINEMENT_MODULES.iter().any(|p| name.starts_with(p))
+}
+
+/// The weights a supervised run updates: [`sft_rule`], restricted to [`is_refinement`] under
+/// `training.refinement_only` (the rest of the policy stays as loaded).
+pub fn sft_trainable(
+    cfg: &crate::PearlConfig,
+) -> impl Fn(&str) -> bool + Send + Sync + Clone + 'static {
+    let (rule, only) = (sft_rule(cfg), cfg.training.refinement_only);
+    move |n: &str| rule(n) && (!only || is_refinement(n))
+}
+
 /// CRG-PRL (App. B.1, Table 7): only RefineNet and FutureEncoder are updated.
 pub fn trainable_rl(name: &str) -> bool {
     name.starts_with("refine_net.") || name.starts_with("future_encoder.")

@@ -1118,8 +1118,9 @@ fn no_augment_trains_on_the_evaluation_preprocessing() -> anyhow::Result<()> {
 
 /// `pearl train --init RUN --k 2` from a K = 0 run: every policy weight starts at the run's
 /// (the frozen LoRA base drawn from that run's seed, whatever this run's seed is), the new
-/// checkpoint keeps the run's architecture with the new K, and options that would reshape the
-/// policy or another dataset's statistics are refused.
+/// checkpoint keeps the run's architecture with the new K, `--refinement-only` moves the
+/// refinement loop's weights alone, and options that would reshape the policy or another
+/// dataset's statistics are refused.
 #[test]
 fn sft_starts_from_a_finished_run_with_init() -> anyhow::Result<()> {
     use pearl_train::stages::sft::{train, SftOptions};
@@ -1185,6 +1186,25 @@ fn sft_starts_from_a_finished_run_with_init() -> anyhow::Result<()> {
     assert_eq!(trained.refine.k, 2);
     assert_eq!(trained.proprio.history, 2);
     assert!(!trained.training.train_backbone);
+
+    // `--refinement-only`: the rounds' modules move, the rest of the policy stays as loaded.
+    let ro = tmp.path().join("k2_refinement_only");
+    // (Two steps: the warm-up's rate at step 0 is 0.)
+    let c = args(&data, &ro, 2);
+    let r = SftOptions {
+        refinement_only: Some(true),
+        ..o.clone()
+    };
+    train(&c, &r)?;
+    let (start, end) = (weights(&base)?, weights(&ro)?);
+    let part = |w: &Snap, refine: bool| -> Snap {
+        w.iter()
+            .filter(|(k, _)| pearl_model::params::is_refinement(k) == refine)
+            .map(|(k, t)| (k.clone(), t.clone()))
+            .collect()
+    };
+    assert_eq!(max_diff(&part(&start, false), &part(&end, false))?, 0.0);
+    assert!(max_diff(&part(&start, true), &part(&end, true))? > 0.0);
 
     let h = SftOptions {
         horizon: Some(4),

@@ -134,6 +134,11 @@ pub struct TrainArgs {
     /// it, and the server keeps that many per session.
     #[arg(long)]
     pub proprio_history: Option<usize>,
+    /// Update only the refinement loop's modules (composer, P_plan, FutureEncoder, RefineNet);
+    /// the rest of the policy keeps its values. With `--init` from a K = 0 run it measures what
+    /// the rounds add to a trained policy (a diagnostic).
+    #[arg(long)]
+    pub refinement_only: bool,
     /// Start from a finished `pearl train` run's policy (its weights and architecture; a fresh
     /// optimiser and schedule), e.g. `--k 4` from a K = 0 run: the paper's SFT starts from a
     /// trained VLA, which the small preset does not have. Same dataset required.
@@ -236,6 +241,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
         future_patch: x.future_patch,
         vision_patch: x.vision_patch,
         proprio_history: x.proprio_history,
+        refinement_only: x.refinement_only.then_some(true),
         init: x.init,
     };
     pearl_train::stages::sft::train(&a, &o)?;

@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Tensor};
 use pearl_data::BatchTensors;
 use pearl_model::checkpoint::{self, FrozenSources, Manifest, STATS_FILE, TOKENIZER_FILE};
-use pearl_model::params::sft_rule;
+use pearl_model::params::{sft_rule, sft_trainable};
 use pearl_model::policy::build_world_model;
 use pearl_model::refine::diagnostics::{round_magnitudes, PlanSensitivity, RoundMagnitudes};
 use pearl_model::refine::{FutureControl, RefineMemory};
@@ -57,6 +57,8 @@ pub struct SftOptions {
     pub vision_patch: Option<usize>,
     /// Proprio states per query P (the data's history window and the encoder's input follow it).
     pub proprio_history: Option<usize>,
+    /// Update only the refinement loop's modules (`TrainingConfig::refinement_only`).
+    pub refinement_only: Option<bool>,
     /// A finished `pearl train` run whose policy weights and architecture this run starts from
     /// (fresh optimiser and schedule): the paper's SFT starts from a trained VLA (OpenVLA-7B),
     /// and the small preset has none, so a K = 0 run stands in for it (docs/training.md).
@@ -82,6 +84,7 @@ impl Default for SftOptions {
             lambda_align: None,
             vision_patch: None,
             proprio_history: None,
+            refinement_only: None,
             init: None,
         }
     }
@@ -158,6 +161,9 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
     }
     if let Some(t) = o.train_backbone {
         cfg.training.train_backbone = t;
+    }
+    if let Some(r) = o.refinement_only {
+        cfg.training.refinement_only = r;
     }
     let wm = match (&o.world_model, o.allow_untrained_wm) {
         (Some(run), _) => {
@@ -347,7 +353,7 @@ impl SftStage {
         }
         // Under `init`, what its file lacks (a frozen LoRA base) is drawn as its checkpoint drew it.
         let seed = init.as_ref().map_or(seed, |(_, s)| *s);
-        let store = ParamStore::new(seed, sft_rule(cfg));
+        let store = ParamStore::new(seed, sft_trainable(cfg));
         if let Some(wm) = &world_model {
             store.load_safetensors(wm, "", dev)?;
         }
