@@ -1205,6 +1205,16 @@ fn sft_starts_from_a_finished_run_with_init() -> anyhow::Result<()> {
     };
     assert_eq!(max_diff(&part(&start, false), &part(&end, false))?, 0.0);
     assert!(max_diff(&part(&start, true), &part(&end, true))? > 0.0);
+    // A run started from that checkpoint without the flag trains the whole policy again.
+    let again = tmp.path().join("k2_from_refinement_only");
+    train(
+        &args(&data, &again, 2),
+        &SftOptions {
+            init: Some(ro.clone()),
+            ..o.clone()
+        },
+    )?;
+    assert!(max_diff(&part(&end, false), &part(&weights(&again)?, false))? > 0.0);
 
     let h = SftOptions {
         horizon: Some(4),

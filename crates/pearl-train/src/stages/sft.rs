@@ -108,7 +108,11 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
             // The architecture (and the horizon / history the data must follow) is the run's.
             data.spec.horizon = c.action_head.horizon;
             data.spec.history = c.proprio.history;
-            c.clone()
+            let mut c = c.clone();
+            // A diagnostic of the run it came from, not part of the architecture: asked for
+            // again or not at all.
+            c.training.refinement_only = false;
+            c
         }
         None => data.cfg.clone(),
     };
