@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from .common import PearlSimError, parse_list
-from .metaworld_env import GOAL_MARKER_RADIUS
+from .metaworld_env import DEFAULT_GOAL_COLOR, GOAL_COLORS, GOAL_MARKER_RADIUS
 
 DEFAULT_RECORD_TASKS = "reach-v3,push-v3,button-press-topdown-v3,drawer-open-v3,door-open-v3"
 DEFAULT_EVAL_SEED = 1000  # recording uses seed 0 by default: MT1 goal sets of different seeds are disjoint
@@ -34,6 +34,8 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--camera", default="corner", help="third-person camera (corner, corner2, corner3, corner4, topview)")
     r.add_argument("--goal-marker", type=float, default=GOAL_MARKER_RADIUS,
                    help="rendered radius of the goal marker in m (Meta-World's own: 0.02; visual only)")
+    r.add_argument("--goal-color", choices=sorted(GOAL_COLORS), default=DEFAULT_GOAL_COLOR,
+                   help="goal marker colour (green: reach's red goal in the other tasks' green; visual only)")
     r.add_argument("--max-steps", type=_positive_int, default=500)
     r.add_argument("--post-success-steps", type=int, default=10, help="steps recorded after the first success")
     r.add_argument("--max-attempts-factor", type=float, default=2.0, help="give up on a task after factor x episodes attempts")
@@ -71,6 +73,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--camera", default="corner")
     e.add_argument("--goal-marker", type=float, default=GOAL_MARKER_RADIUS,
                    help="rendered radius of the goal marker in m; the recording's (Meta-World's own: 0.02)")
+    e.add_argument("--goal-color", choices=sorted(GOAL_COLORS), default=DEFAULT_GOAL_COLOR,
+                   help="goal marker colour; the recording's")
     e.add_argument("--replan-steps", type=int, default=0, help="actions executed per chunk (0 = the whole chunk)")
     e.add_argument("--max-steps", type=_positive_int, default=500)
     e.add_argument("--out", required=True, type=Path)
@@ -111,7 +115,8 @@ def main(argv: list[str] | None = None) -> int:
             from .record_metaworld import record
 
             rep = record(parse_list(args.tasks), args.episodes, args.seed, args.image_size, args.out,
-                         camera=args.camera, goal_marker=args.goal_marker, max_steps=args.max_steps,
+                         camera=args.camera, goal_marker=args.goal_marker, goal_color=args.goal_color,
+                         max_steps=args.max_steps,
                          post_success_steps=args.post_success_steps,
                          max_attempts_factor=args.max_attempts_factor, action_noise=args.action_noise,
                          overwrite=args.overwrite)
@@ -141,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
 
             res = evaluate(args.host, args.port, parse_list(args.tasks), args.episodes, args.seed, args.image_size,
                            args.replan_steps, args.out, video_dir=args.video_dir, camera=args.camera,
-                           goal_marker=args.goal_marker,
+                           goal_marker=args.goal_marker, goal_color=args.goal_color,
                            max_steps=args.max_steps)
             print(json.dumps(res["summary"], indent=1))
         elif args.cmd == "eval-libero":

@@ -26,6 +26,7 @@ from .common import (
 from .common import eval_summary, runs_summary  # the results JSON's summaries
 from .metaworld_env import (
     DEFAULT_CAMERA,
+    DEFAULT_GOAL_COLOR,
     GOAL_MARKER_RADIUS,
     MAX_EPISODE_STEPS,
     MetaWorldSim,
@@ -86,12 +87,13 @@ def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, rep
 
 def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, image_size: int, replan_steps: int,
              out: Path, video_dir: Path | None = None, camera: str = DEFAULT_CAMERA,
-             max_steps: int = MAX_EPISODE_STEPS, goal_marker: float = GOAL_MARKER_RADIUS) -> dict[str, Any]:
+             max_steps: int = MAX_EPISODE_STEPS, goal_marker: float = GOAL_MARKER_RADIUS,
+             goal_color: str = DEFAULT_GOAL_COLOR) -> dict[str, Any]:
     if not tasks:
         raise PearlSimError("no tasks given")
     if max_steps <= 0 or max_steps > MAX_EPISODE_STEPS:
         raise PearlSimError(f"--max-steps must be in [1, {MAX_EPISODE_STEPS}]")
-    prompts = {t: instruction_for(t) for t in tasks}
+    prompts = {t: instruction_for(t, goal_color) for t in tasks}
     policy = connect_policy(host, port)
     try:
         metadata = policy.get_server_metadata()
@@ -99,12 +101,13 @@ def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, i
             "benchmark": "metaworld-v3",
             "server": {"host": host, "port": port, "metadata": _plain(metadata)},
             "config": {"tasks": tasks, "episodes": episodes, "seed": seed, "image_size": image_size, "camera": camera,
-                       "goal_marker": goal_marker, "replan_steps": replan_steps, "max_steps": max_steps},
+                       "goal_marker": goal_marker, "goal_color": goal_color, "replan_steps": replan_steps, "max_steps": max_steps},
             "tasks": {},
         }
         t0 = time.time()
         for task in tasks:
-            sim = MetaWorldSim(task, seed, image_size=image_size, camera=camera, goal_marker=goal_marker)
+            sim = MetaWorldSim(task, seed, image_size=image_size, camera=camera, goal_marker=goal_marker,
+                               goal_color=goal_color)
             eps = []
             bar = Progress(episodes, desc=f"eval {task}")
             try:

@@ -30,6 +30,14 @@ ROTATE_180_CAMERAS = {"corner", "corner2", "corner3", "corner4"}
 # 0.02 m covers 1-4 pixels of the 64 px corner view (reach, push: measured over 10 episodes), so
 # the goal is barely in the image; at 0.04 m it covers 7-12. Recorder and evaluator share it.
 GOAL_MARKER_RADIUS = 0.04
+# Colour of the goal marker. Meta-World draws every task's goal green (0, 0.8, 0) except reach's,
+# which is red (0.8, 0, 0), the colour of the Sawyer arm it sits beside in the 64 px view.
+# "green" draws reach's goal in the other tasks' colour; "native" keeps Meta-World's.
+GOAL_COLORS: dict[str, tuple[float, float, float, float] | None] = {
+    "native": None,
+    "green": (0.0, 0.8, 0.0, 1.0),
+}
+DEFAULT_GOAL_COLOR = "native"
 
 PROPRIO_NAMES = ["hand_x", "hand_y", "hand_z", "gripper_opening"]
 ACTION_NAMES = ["dx", "dy", "dz", "gripper"]
@@ -105,11 +113,19 @@ def _quiet_import_metaworld():
     return metaworld
 
 
-def instruction_for(task: str) -> str:
+def instruction_for(task: str, goal_color: str = DEFAULT_GOAL_COLOR) -> str:
+    """The task's instruction; with a recoloured goal marker it names the colour drawn."""
     if task not in INSTRUCTIONS:
         known = ", ".join(sorted(INSTRUCTIONS))
         raise PearlSimError(f"no instruction defined for Meta-World task {task!r}; supported: {known}")
-    return INSTRUCTIONS[task]
+    check_goal_color(goal_color)
+    text = INSTRUCTIONS[task]
+    return text if goal_color == "native" else text.replace("the red target", f"the {goal_color} target")
+
+
+def check_goal_color(goal_color: str) -> None:
+    if goal_color not in GOAL_COLORS:
+        raise PearlSimError(f"unknown goal colour {goal_color!r}; choose one of {', '.join(GOAL_COLORS)}")
 
 
 def expert_policy_for(task: str):
@@ -167,7 +183,8 @@ class MetaWorldSim:
 
     def __init__(self, task: str, seed: int, image_size: int = 64, camera: str = DEFAULT_CAMERA,
                  wrist_camera: str = WRIST_CAMERA, fast_render: bool = True,
-                 goal_marker: float = GOAL_MARKER_RADIUS):
+                 goal_marker: float = GOAL_MARKER_RADIUS, goal_color: str = DEFAULT_GOAL_COLOR):
+        check_goal_color(goal_color)
         if image_size < 8 or image_size > 1024:
             raise PearlSimError(f"image size must be in [8, 1024], got {image_size}")
         if not 0.0 < goal_marker <= 0.2:
@@ -187,7 +204,10 @@ class MetaWorldSim:
         goal = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, "goal")
         if goal >= 0:  # tasks without a goal site (button-press-topdown) render unchanged
             model.site_size[goal][0] = goal_marker
-        self.goal_marker = goal_marker
+            rgba = GOAL_COLORS[goal_color]
+            if rgba is not None:
+                model.site_rgba[goal] = rgba
+        self.goal_marker, self.goal_color = goal_marker, goal_color
         if fast_render:
             # Anti-aliasing off: multisampling is read when the GL context is made, so set it first.
             model.vis.quality.offsamples = 0

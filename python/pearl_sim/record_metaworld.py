@@ -15,6 +15,7 @@ from .lerobot_writer import LeRobotWriter
 from .metaworld_env import (
     ACTION_NAMES,
     DEFAULT_CAMERA,
+    DEFAULT_GOAL_COLOR,
     GOAL_MARKER_RADIUS,
     MAX_EPISODE_STEPS,
     PROPRIO_NAMES,
@@ -64,7 +65,7 @@ def run_expert_episode(sim: MetaWorldSim, policy, episode: int, max_steps: int, 
 def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Path, camera: str = DEFAULT_CAMERA,
            max_steps: int = MAX_EPISODE_STEPS, post_success_steps: int = 10, max_attempts_factor: float = 2.0,
            action_noise: float = 0.0, overwrite: bool = False,
-           goal_marker: float = GOAL_MARKER_RADIUS) -> dict[str, Any]:
+           goal_marker: float = GOAL_MARKER_RADIUS, goal_color: str = DEFAULT_GOAL_COLOR) -> dict[str, Any]:
     if not tasks:
         raise PearlSimError("no tasks given")
     if episodes <= 0:
@@ -73,16 +74,17 @@ def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Pat
         raise PearlSimError(f"--max-steps must be in [1, {MAX_EPISODE_STEPS}]")
     if action_noise < 0:
         raise PearlSimError("--action-noise must be >= 0")
-    instructions = {t: instruction_for(t) for t in tasks}  # fail fast on unknown tasks
+    instructions = {t: instruction_for(t, goal_color) for t in tasks}  # fail fast on unknown tasks
     policies = {t: expert_policy_for(t) for t in tasks}
     writer: LeRobotWriter | None = None
     report: dict[str, Any] = {"seed": seed, "image_size": image_size, "camera": camera, "goal_marker": goal_marker,
-                              "tasks": {}}
+                              "goal_color": goal_color, "tasks": {}}
     t0 = time.time()
     total_steps = 0
     max_attempts = max(episodes, int(np.ceil(episodes * max_attempts_factor)))
     for task in tasks:
-        sim = MetaWorldSim(task, seed, image_size=image_size, camera=camera, goal_marker=goal_marker)
+        sim = MetaWorldSim(task, seed, image_size=image_size, camera=camera, goal_marker=goal_marker,
+                           goal_color=goal_color)
         try:
             if writer is None:
                 writer = LeRobotWriter(out, fps=sim.fps, features=metaworld_features(image_size),

@@ -73,6 +73,38 @@ def test_goal_marker_is_visible_and_shared_by_recorder_and_evaluator(tmp_path):
 
 
 @requires_metaworld
+def test_green_goal_colour_changes_the_goal_pixels_and_the_instruction(tmp_path):
+    """`goal_color="green"` draws reach's red goal in the other tasks' green: the same episode
+    renders the same image except for green pixels where the goal is; the prompt names the
+    colour, the results JSON records it, and an unknown colour is refused."""
+    from pearl_sim.eval_metaworld import evaluate
+    from pearl_sim.metaworld_env import MetaWorldSim, instruction_for
+
+    def frame(color):
+        sim = MetaWorldSim("reach-v3", 1000, image_size=64, goal_color=color)
+        sim.reset(0)
+        img = sim.render(sim.camera).astype(int)
+        sim.close()
+        return img
+
+    native, green = frame("native"), frame("green")
+    changed = np.abs(native - green).sum(-1) > 0
+    assert 0 < changed.sum() < 40  # the goal marker only
+    assert (green[changed][:, 1] > green[changed][:, 0]).all()  # now green where it was red
+    assert (native[changed][:, 0] > native[changed][:, 1]).all()
+    assert instruction_for("reach-v3") == "reach the red target"
+    assert instruction_for("reach-v3", "green") == "reach the green target"
+    assert instruction_for("push-v3", "green") == instruction_for("push-v3")
+    with pytest.raises(PearlSimError, match="goal colour"):
+        MetaWorldSim("reach-v3", 1000, goal_color="purple")
+    with FakePolicyServer(action_dim=4, horizon=8) as srv:
+        evaluate("127.0.0.1", srv.port, ["reach-v3"], 1, 1000, 32, 0, tmp_path / "r.json", max_steps=8,
+                 goal_color="green")
+    assert json.loads((tmp_path / "r.json").read_text())["config"]["goal_color"] == "green"
+    assert srv.requests[0]["prompt"] == "reach the green target"
+
+
+@requires_metaworld
 def test_eval_metaworld_bad_reply_is_a_clear_error(tmp_path):
     from pearl_sim.eval_metaworld import evaluate
 

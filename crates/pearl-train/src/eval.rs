@@ -56,6 +56,9 @@ pub struct SimEval {
     /// Rendered radius of Meta-World's goal marker in metres (`None`: the driver's default,
     /// 0.04; recordings made before it existed used Meta-World's 0.02).
     pub goal_marker: Option<f64>,
+    /// Colour of Meta-World's goal marker (`native` or `green`; `None`: the driver's default,
+    /// `native`).
+    pub goal_color: Option<String>,
     /// Output directory: `eval_<sim>.json` (the driver's results) and `eval_<sim>.png`.
     pub out: PathBuf,
     /// The `pearl-sim` driver (default: [`default_driver`]).
@@ -127,17 +130,32 @@ pub fn task_results(v: &serde_json::Value) -> Vec<TaskResult> {
         .collect()
 }
 
-/// The Meta-World goal-marker radius a dataset was rendered with, from the recorder's
-/// `recording_report.json` (a report without the key predates the setting: Meta-World's
-/// 0.02 m); `None` without a readable report (the driver's default).
-pub fn recorded_goal_marker(dataset: &Path) -> Option<f64> {
+/// How a Meta-World recording drew its goal marker; evaluation must draw it the same way.
+#[derive(Clone, Debug, PartialEq)]
+pub struct GoalRender {
+    /// Radius in metres.
+    pub marker: f64,
+    /// `native` (Meta-World's colours) or `green`.
+    pub color: String,
+}
+
+/// The goal marker a dataset was rendered with, from the recorder's `recording_report.json`.
+/// A key the report lacks predates its setting: Meta-World's 0.02 m, its native colours.
+/// `None` without a readable report (the driver's defaults).
+pub fn recorded_goal_render(dataset: &Path) -> Option<GoalRender> {
     let text = std::fs::read_to_string(dataset.join("recording_report.json")).ok()?;
     let v: serde_json::Value = serde_json::from_str(&text).ok()?;
-    Some(
-        v.get("goal_marker")
+    Some(GoalRender {
+        marker: v
+            .get("goal_marker")
             .and_then(|r| r.as_f64())
             .unwrap_or(0.02),
-    )
+        color: v
+            .get("goal_color")
+            .and_then(|c| c.as_str())
+            .unwrap_or("native")
+            .to_string(),
+    })
 }
 
 impl SimEval {
@@ -171,6 +189,9 @@ impl SimEval {
             if let Some(r) = self.goal_marker {
                 cmd.args(["--goal-marker", &r.to_string()]);
             }
+            if let Some(c) = &self.goal_color {
+                cmd.args(["--goal-color", c]);
+            }
         }
         if let Some(v) = &self.video_dir {
             cmd.arg("--video-dir").arg(v);
@@ -182,8 +203,10 @@ impl SimEval {
 /// Serve `policy` on `e.host:e.port`, run the simulator driver against it, then read its
 /// results and draw the bar chart (titled `title`) into `e.out`.
 pub fn run(policy: Arc<dyn PolicyRunner>, e: &SimEval, title: &str) -> anyhow::Result<EvalReport> {
-    if e.goal_marker.is_some() && e.sim != Simulator::MetaWorld {
-        anyhow::bail!("--goal-marker is a Meta-World render setting (--sim metaworld)");
+    if (e.goal_marker.is_some() || e.goal_color.is_some()) && e.sim != Simulator::MetaWorld {
+        anyhow::bail!(
+            "--goal-marker / --goal-color are Meta-World render settings (--sim metaworld)"
+        );
     }
     std::fs::create_dir_all(&e.out)?;
     let results = e.out.join(format!("eval_{}.json", e.sim.name()));
@@ -283,20 +306,32 @@ mod tests {
         assert_eq!("libero".parse::<Simulator>().unwrap(), Simulator::Libero);
     }
 
-    /// The marker radius comes from the dataset's recording report: the recorded value, 0.02
-    /// for a report that predates the setting, `None` (the driver's default) without a report.
+    /// The marker comes from the dataset's recording report: the recorded values, 0.02 m and
+    /// native colours for a report that predates them, `None` (the driver's defaults) without a
+    /// report.
     #[test]
     fn goal_marker_follows_the_recording_report() -> anyhow::Result<()> {
         let tmp = tempfile::tempdir()?;
         let ds = tmp.path();
-        assert_eq!(recorded_goal_marker(ds), None);
+        let render = |marker: f64, color: &str| {
+            Some(GoalRender {
+                marker,
+                color: color.into(),
+            })
+        };
+        assert_eq!(recorded_goal_render(ds), None);
         std::fs::write(ds.join("recording_report.json"), r#"{"seed": 0}"#)?;
-        assert_eq!(recorded_goal_marker(ds), Some(0.02));
+        assert_eq!(recorded_goal_render(ds), render(0.02, "native"));
         std::fs::write(
             ds.join("recording_report.json"),
             r#"{"seed": 0, "goal_marker": 0.04}"#,
         )?;
-        assert_eq!(recorded_goal_marker(ds), Some(0.04));
+        assert_eq!(recorded_goal_render(ds), render(0.04, "native"));
+        std::fs::write(
+            ds.join("recording_report.json"),
+            r#"{"seed": 0, "goal_marker": 0.04, "goal_color": "green"}"#,
+        )?;
+        assert_eq!(recorded_goal_render(ds), render(0.04, "green"));
         Ok(())
     }
 
@@ -311,6 +346,7 @@ mod tests {
             sim_seed: 1000,
             replan_steps: 4,
             goal_marker: None,
+            goal_color: None,
             out: PathBuf::from("out"),
             driver: Some(PathBuf::from("drv")),
             video_dir: None,
@@ -329,9 +365,10 @@ mod tests {
             "eval-metaworld --tasks reach-v3 --episodes 2 --seed 1000 --host 127.0.0.1 --port 9 --out r.json --replan-steps 4"
         );
         e.goal_marker = Some(0.02);
+        e.goal_color = Some("green".into());
         assert!(args(&e)
             .join(" ")
-            .ends_with("--replan-steps 4 --goal-marker 0.02"));
+            .ends_with("--replan-steps 4 --goal-marker 0.02 --goal-color green"));
         e.sim = Simulator::Libero;
         e.video_dir = Some(PathBuf::from("v"));
         assert_eq!(

@@ -36,8 +36,13 @@ pub struct EvalArgs {
     /// (default: the one `--recording` gives, else the driver's 0.04).
     #[arg(long)]
     pub goal_marker: Option<f64>,
+    /// Meta-World goal-marker colour, `native` or `green`, as the policy's recording rendered it
+    /// (default: the one `--recording` gives, else the driver's `native`).
+    #[arg(long, value_parser = ["native", "green"])]
+    pub goal_color: Option<String>,
     /// The Meta-World dataset the policy was trained on: its `recording_report.json` gives the
-    /// render settings to evaluate with (the goal marker; 0.02 m for recordings that predate it).
+    /// render settings to evaluate with (the goal marker's radius and colour; 0.02 m and native
+    /// colours for recordings that predate them).
     #[arg(long)]
     pub recording: Option<PathBuf>,
     /// Output directory (results JSON, bar chart).
@@ -53,6 +58,17 @@ pub struct EvalArgs {
 
 pub fn run(a: EvalArgs) -> anyhow::Result<()> {
     let sim = a.sim.parse()?;
+    let recorded = match &a.recording {
+        Some(ds) => Some(
+            pearl_train::eval::recorded_goal_render(ds).with_context(|| {
+                format!(
+                    "--recording {}: no readable recording_report.json",
+                    ds.display()
+                )
+            })?,
+        ),
+        None => None,
+    };
     let runner = Arc::new(a.serve.policy()?);
     let e = SimEval {
         sim,
@@ -61,18 +77,8 @@ pub fn run(a: EvalArgs) -> anyhow::Result<()> {
         suite: a.suite,
         sim_seed: a.sim_seed,
         replan_steps: a.replan_steps,
-        goal_marker: match (a.goal_marker, &a.recording) {
-            (Some(r), _) => Some(r),
-            (None, Some(ds)) => Some(pearl_train::eval::recorded_goal_marker(ds).with_context(
-                || {
-                    format!(
-                        "--recording {}: no readable recording_report.json",
-                        ds.display()
-                    )
-                },
-            )?),
-            (None, None) => None,
-        },
+        goal_marker: a.goal_marker.or(recorded.as_ref().map(|r| r.marker)),
+        goal_color: a.goal_color.or(recorded.map(|r| r.color)),
         out: a.out,
         driver: a.driver,
         video_dir: a.video_dir,

@@ -289,8 +289,9 @@ fn eval_args(study: &StudyConfig, arm: &Arm, paths: &ArmPaths) -> Vec<String> {
     if let Some(c) = &arm.eval_future_control {
         a.extend(["--future-control".into(), c.clone()]);
     }
-    if let Some(r) = crate::eval::recorded_goal_marker(&study.dataset) {
-        a.extend(["--goal-marker".into(), r.to_string()]);
+    if let Some(r) = crate::eval::recorded_goal_render(&study.dataset) {
+        a.extend(["--goal-marker".into(), r.marker.to_string()]);
+        a.extend(["--goal-color".into(), r.color]);
     }
     a
 }
