@@ -187,3 +187,17 @@ def test_eval_libero_protocol(tmp_path):
     tr = task["episodes"][0]
     assert tr["steps"] == 16 and tr["error"] is None and tr["success"] is False
     assert res["config"]["num_steps_wait"] == NUM_STEPS_WAIT and res["config"]["max_steps_is_oft"] is False
+
+
+def test_goal_colours_match_the_rust_cli():
+    """`pearl eval --goal-color` validates against `pearl_train::eval::GOAL_COLORS`; it must list
+    exactly the colours the driver draws."""
+    import re
+    from pathlib import Path
+
+    from pearl_sim.metaworld_env import GOAL_COLORS
+
+    src = (Path(__file__).resolve().parents[2] / "crates/pearl-train/src/eval.rs").read_text()
+    m = re.search(r"pub const GOAL_COLORS: \[&str; \d+\] = \[([^\]]*)\];", src)
+    assert m, "GOAL_COLORS not found in crates/pearl-train/src/eval.rs"
+    assert re.findall(r'"([a-z]+)"', m.group(1)) == list(GOAL_COLORS)

@@ -130,6 +130,10 @@ pub fn task_results(v: &serde_json::Value) -> Vec<TaskResult> {
         .collect()
 }
 
+/// The goal-marker colours the Meta-World driver draws (`python/pearl_sim/metaworld_env.py`
+/// `GOAL_COLORS`): Meta-World's own, or reach's red goal in the other tasks' green.
+pub const GOAL_COLORS: [&str; 2] = ["native", "green"];
+
 /// How a Meta-World recording drew its goal marker; evaluation must draw it the same way.
 #[derive(Clone, Debug, PartialEq)]
 pub struct GoalRender {

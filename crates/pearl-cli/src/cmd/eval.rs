@@ -38,7 +38,7 @@ pub struct EvalArgs {
     pub goal_marker: Option<f64>,
     /// Meta-World goal-marker colour, `native` or `green`, as the policy's recording rendered it
     /// (default: the one `--recording` gives, else the driver's `native`).
-    #[arg(long, value_parser = ["native", "green"])]
+    #[arg(long, value_parser = pearl_train::eval::GOAL_COLORS)]
     pub goal_color: Option<String>,
     /// The Meta-World dataset the policy was trained on: its `recording_report.json` gives the
     /// render settings to evaluate with (the goal marker's radius and colour; 0.02 m and native
