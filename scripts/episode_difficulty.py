@@ -18,32 +18,37 @@ import numpy as np
 from pearl_sim.metaworld_env import MetaWorldSim
 
 TASKS = ["reach-v3", "push-v3", "button-press-topdown-v3", "drawer-open-v3", "door-open-v3"]
+# The positions that define an episode of the task: reach's puck is drawn at random too but plays
+# no part; button, drawer and door place their goal at a fixed offset from the object.
+TASK_POSITIONS = {"reach-v3": ("goal",), "push-v3": ("goal", "object")}
+DEFAULT_POSITIONS = ("object",)
 
 
 def positions(task: str, seed: int, episodes: int) -> np.ndarray:
-    """Per episode: the goal position, then the object's initial position where the task has one."""
+    """Per episode: the task's positions (`TASK_POSITIONS`): the goal and / or the object's initial one."""
     sim = MetaWorldSim(task, seed)
     rows = []
     for e in range(episodes):
         sim.reset(e)
         env = sim.env.unwrapped if hasattr(sim.env, "unwrapped") else sim.env
-        goal = np.asarray(getattr(env, "_target_pos"), dtype=np.float64)
-        obj = np.asarray(getattr(env, "obj_init_pos", np.zeros(3)), dtype=np.float64)
-        rows.append(np.concatenate([goal, obj]))
+        named = {"goal": env._target_pos, "object": getattr(env, "obj_init_pos", np.zeros(3))}
+        keys = TASK_POSITIONS.get(task, DEFAULT_POSITIONS)
+        rows.append(np.concatenate([np.asarray(named[k], dtype=np.float64) for k in keys]))
     sim.close()
     return np.stack(rows)
 
 
-def successes(paths: list[str], seed: int, episodes: int) -> tuple[dict, int]:
-    """How many of the evaluation files (same sim seed and episodes) each episode succeeded in."""
-    count, used = {}, 0
+def successes(paths: list[str], seed: int, episodes: int) -> tuple[dict, dict]:
+    """How many of the evaluation files (same sim seed and episodes) each episode succeeded in,
+    and how many of them evaluated each task."""
+    count, used = {}, {}
     for p in paths:
         d = json.load(open(p))
         cfg = d.get("config", {})
         if cfg.get("seed") != seed or cfg.get("episodes") != episodes:
             continue
-        used += 1
         for task, v in d["tasks"].items():
+            used[task] = used.get(task, 0) + 1
             for ep in v["episodes"]:
                 key = (task, ep["episode"])
                 count[key] = count.get(key, 0) + int(bool(ep["success"]))
@@ -62,11 +67,11 @@ def main() -> None:
     a = ap.parse_args()
     paths = [p for g in a.evals for p in sorted(glob.glob(g))]
     count, used = successes(paths, a.eval_seed, a.eval_episodes)
-    out = {"evaluations": used, "tasks": {}}
+    out = {"evaluation_files": len(paths), "tasks": {}}
     for task in a.tasks.split(","):
         train = positions(task, a.train_seed, a.train_episodes)
         ev = positions(task, a.eval_seed, a.eval_episodes)
-        moving = np.ptp(train, axis=0) > 1e-6  # coordinates the task randomises
+        moving = np.ptp(train, axis=0) > 1e-6  # the coordinates the task randomises
         mean = train[:, moving].mean(axis=0)
         rows = []
         for e, p in enumerate(ev):
@@ -78,13 +83,20 @@ def main() -> None:
                 "successes": count.get((task, e), 0),
             })
         spread = float(np.mean(np.linalg.norm(train[:, moving] - mean, axis=1)))
-        out["tasks"][task] = {"demo_spread_m": spread, "episodes": rows}
+        out["tasks"][task] = {
+            "positions": list(TASK_POSITIONS.get(task, DEFAULT_POSITIONS)),
+            "evaluations": used.get(task, 0),
+            "demo_spread_m": spread,
+            "episodes": rows,
+        }
     if a.json:
         print(json.dumps(out, indent=1))
         return
-    print(f"{used} evaluation files; distances over the coordinates each task randomises")
+    print(f"{len(paths)} evaluation files given; distances over the randomised coordinates of each task's positions")
     for task, t in out["tasks"].items():
-        print(f"\n{task} (demonstrations' mean distance to their mean: {t['demo_spread_m']:.3f} m)")
+        used = t["evaluations"]
+        print(f"\n{task} ({'+'.join(t['positions'])}; demonstrations' mean distance to their mean:"
+              f" {t['demo_spread_m']:.3f} m; {used} evaluations)")
         print("episode | to mean (m) | to nearest demo (m) | successes")
         for r in t["episodes"]:
             print(f"{r['episode']:7d} | {r['to_mean_m']:.3f} | {r['to_nearest_demo_m']:.3f} | {r['successes']}/{used}")

@@ -31,7 +31,7 @@ def test_successes_count_matching_evaluations_only(tmp_path):
     write_eval(tmp_path / "b.json", 1000, {"reach-v3": {2}})
     write_eval(tmp_path / "c.json", 7, {"reach-v3": {0, 1, 2}})  # another sim seed: not counted
     count, used = mod.successes([str(p) for p in sorted(tmp_path.glob("*.json"))], 1000, 3)
-    assert used == 2
+    assert used == {"reach-v3": 2}
     assert [count.get(("reach-v3", e), 0) for e in range(3)] == [1, 0, 2]
 
 
@@ -46,4 +46,6 @@ def test_demonstrations_are_their_own_nearest_and_goals_vary(tmp_path):
     assert len(rows) == 4
     assert all(r["to_nearest_demo_m"] < 1e-9 for r in rows)
     assert len({round(r["to_mean_m"], 6) for r in rows}) == 4  # the goals differ per episode
-    assert json.loads(out.stdout)["tasks"]["reach-v3"]["demo_spread_m"] > 0.01
+    reach = json.loads(out.stdout)["tasks"]["reach-v3"]
+    assert reach["demo_spread_m"] > 0.01
+    assert reach["positions"] == ["goal"]  # reach's puck is random too, but not part of the task
