@@ -55,6 +55,7 @@ def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, rep
                        record_video: bool = False, history_len: int = 0) -> dict[str, Any]:
     sim.reset(episode)
     success, steps, queries, infer_ms = False, 0, 0, []
+    closest = float("inf")  # Meta-World's success distance (`obj_to_target`): how near a failure came
     frames: list[np.ndarray] = []
     states: list[np.ndarray] = []
     while steps < max_steps and not success:
@@ -71,6 +72,7 @@ def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, rep
         for i, a in enumerate(chunk[:n]):
             raw, ok, truncated = sim.step(a)
             steps += 1
+            closest = min(closest, float(sim.last_info.get("obj_to_target", float("inf"))))
             if i < n - 1:
                 states.append(proprio_from_obs(raw))
             if record_video:
@@ -82,7 +84,8 @@ def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, rep
             if truncated or steps >= max_steps:
                 break
     return {"episode": episode, "success": success, "steps": steps, "queries": queries,
-            "mean_infer_ms": float(np.mean(infer_ms)) if infer_ms else None, "frames": frames}
+            "mean_infer_ms": float(np.mean(infer_ms)) if infer_ms else None,
+            "min_obj_to_target": closest if np.isfinite(closest) else None, "frames": frames}
 
 
 def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, image_size: int, replan_steps: int,

@@ -219,6 +219,7 @@ class MetaWorldSim:
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.fps = control_fps(self.env)
         self.last_obs: np.ndarray | None = None
+        self.last_info: dict[str, Any] = {}  # Meta-World's info of the last step (`obj_to_target` etc.)
 
     def reset(self, episode: int) -> np.ndarray:
         self.env.set_task(task_for_episode(self.task, self.seed, episode))
@@ -235,6 +236,7 @@ class MetaWorldSim:
             raise PearlSimError(f"Meta-World actions are 4-D, got shape {a.shape}")
         obs, _reward, _term, truncated, info = self.env.step(a)
         self.last_obs = np.asarray(obs, dtype=np.float64)
+        self.last_info = info
         return self.last_obs, bool(info.get("success", False)), bool(truncated)
 
     def render(self, camera: str) -> np.ndarray:

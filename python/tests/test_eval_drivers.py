@@ -40,6 +40,9 @@ def test_eval_metaworld_protocol(tmp_path):
     assert out["summary"]["overall"]["trials"] == 2
     assert out["server"]["metadata"]["action_dim"] == 4
     assert res["tasks"]["reach-v3"]["episodes"][0]["steps"] == 12
+    # zero actions: the hand stays where it started, far from the goal (reach's tolerance: 5 cm)
+    for ep in t["episodes"]:
+        assert ep["min_obj_to_target"] > 0.05
 
 
 @requires_metaworld
@@ -142,6 +145,7 @@ def test_replaying_a_recording_through_the_evaluator_succeeds(tmp_path):
     ep = res["tasks"]["push-v3"]["episodes"][0]
     assert ep["success"] is True
     assert ep["steps"] <= len(actions) - 10 + 1  # success at the same step as in the recording
+    assert ep["min_obj_to_target"] <= 0.05  # the puck reached push-v3's 5 cm tolerance
 
 
 @requires_metaworld
