@@ -30,6 +30,8 @@ ROTATE_180_CAMERAS = {"corner", "corner2", "corner3", "corner4"}
 # 0.02 m covers 1-4 pixels of the 64 px corner view (reach, push: measured over 10 episodes), so
 # the goal is barely in the image; at 0.04 m it covers 7-12. Recorder and evaluator share it.
 GOAL_MARKER_RADIUS = 0.04
+# Largest `--start-noise` (m per axis): the hand stays above the table and inside its mocap box.
+MAX_START_NOISE = 0.1
 # Colour of the goal marker. Meta-World draws every task's goal green (0, 0.8, 0) except reach's,
 # which is red (0.8, 0, 0), the colour of the Sawyer arm it sits beside in the 64 px view.
 # "green" draws reach's goal in the other tasks' colour; "native" keeps Meta-World's.
@@ -219,10 +221,15 @@ class MetaWorldSim:
             self.renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
         self.fps = control_fps(self.env)
         self.last_obs: np.ndarray | None = None
+        self.default_hand_init = np.array(self.env.hand_init_pos, dtype=np.float64)
         self.last_info: dict[str, Any] = {}  # Meta-World's info of the last step (`obj_to_target` etc.)
 
-    def reset(self, episode: int) -> np.ndarray:
+    def reset(self, episode: int, hand_offset: np.ndarray | None = None) -> np.ndarray:
+        """Episode `episode`'s goal; `hand_offset` (m, xyz) moves the hand's start from the
+        task's own `hand_init_pos` (the recorder's `--start-noise`; evaluation never does)."""
         self.env.set_task(task_for_episode(self.task, self.seed, episode))
+        start = self.default_hand_init if hand_offset is None else self.default_hand_init + np.asarray(hand_offset)
+        self.env.hand_init_pos = start
         # Meta-World ignores reset(seed=...); its randomness is the task's fixed goal vector.
         # Seed the env's own RNG anyway so nothing else can drift between runs.
         self.env.seed(self.seed * 100003 + episode)

@@ -18,6 +18,7 @@ from .metaworld_env import (
     DEFAULT_GOAL_COLOR,
     GOAL_MARKER_RADIUS,
     MAX_EPISODE_STEPS,
+    MAX_START_NOISE,
     PROPRIO_NAMES,
     MetaWorldSim,
     expert_policy_for,
@@ -36,9 +37,10 @@ def metaworld_features(image_size: int) -> dict[str, dict]:
 
 
 def run_expert_episode(sim: MetaWorldSim, policy, episode: int, max_steps: int, post_success_steps: int,
-                       action_noise: float = 0.0, rng: np.random.Generator | None = None) -> tuple[dict[str, np.ndarray], bool]:
+                       action_noise: float = 0.0, rng: np.random.Generator | None = None,
+                       hand_offset: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], bool]:
     """Roll out the scripted expert; frame t = (observation before the step, action taken at t)."""
-    obs = sim.reset(episode)
+    obs = sim.reset(episode, hand_offset)
     images, wrists, states, actions = [], [], [], []
     success_at = None
     for t in range(max_steps):
@@ -65,7 +67,8 @@ def run_expert_episode(sim: MetaWorldSim, policy, episode: int, max_steps: int, 
 def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Path, camera: str = DEFAULT_CAMERA,
            max_steps: int = MAX_EPISODE_STEPS, post_success_steps: int = 10, max_attempts_factor: float = 2.0,
            action_noise: float = 0.0, overwrite: bool = False,
-           goal_marker: float = GOAL_MARKER_RADIUS, goal_color: str = DEFAULT_GOAL_COLOR) -> dict[str, Any]:
+           goal_marker: float = GOAL_MARKER_RADIUS, goal_color: str = DEFAULT_GOAL_COLOR,
+           start_noise: float = 0.0) -> dict[str, Any]:
     if not tasks:
         raise PearlSimError("no tasks given")
     if episodes <= 0:
@@ -74,11 +77,13 @@ def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Pat
         raise PearlSimError(f"--max-steps must be in [1, {MAX_EPISODE_STEPS}]")
     if action_noise < 0:
         raise PearlSimError("--action-noise must be >= 0")
+    if not 0.0 <= start_noise <= MAX_START_NOISE:
+        raise PearlSimError(f"--start-noise must be in [0, {MAX_START_NOISE}] m")
     instructions = {t: instruction_for(t, goal_color) for t in tasks}  # fail fast on unknown tasks
     policies = {t: expert_policy_for(t) for t in tasks}
     writer: LeRobotWriter | None = None
     report: dict[str, Any] = {"seed": seed, "image_size": image_size, "camera": camera, "goal_marker": goal_marker,
-                              "goal_color": goal_color, "tasks": {}}
+                              "goal_color": goal_color, "start_noise": start_noise, "tasks": {}}
     t0 = time.time()
     total_steps = 0
     max_attempts = max(episodes, int(np.ceil(episodes * max_attempts_factor)))
@@ -91,13 +96,16 @@ def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Pat
                                        robot_type="sawyer", overwrite=overwrite)
                 report["fps"] = sim.fps
             rng = np.random.default_rng([seed, zlib.crc32(task.encode())]) if action_noise > 0 else None
+            # Its own stream, so the action noise of a recording does not change with --start-noise.
+            start_rng = np.random.default_rng([seed, zlib.crc32(task.encode()), 1]) if start_noise > 0 else None
             kept, attempts, failed, lengths = 0, 0, [], []
             bar = Progress(episodes, desc=f"record {task}")
             t_task = time.time()
             steps_task = 0
             while kept < episodes and attempts < max_attempts:
+                offset = start_rng.uniform(-start_noise, start_noise, size=3) if start_rng is not None else None
                 data, ok = run_expert_episode(sim, policies[task], attempts, max_steps, post_success_steps,
-                                              action_noise, rng)
+                                              action_noise, rng, offset)
                 steps_task += len(data["action"])
                 if ok:
                     writer.add_episode(data, instructions[task])

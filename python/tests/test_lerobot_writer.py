@@ -180,3 +180,28 @@ def test_record_one_episode_and_reread(tmp_path):
     record(["reach-v3"], 1, 5, 32, tmp_path / "c")
     tc = read_lerobot_dataset(tmp_path / "c")["data"]
     assert not np.array_equal(np.stack(tc.column("action").to_numpy(zero_copy_only=False))[:5], act[:5])
+
+
+@requires_metaworld
+def test_start_noise_moves_the_hand_start_within_bounds_and_is_seeded(tmp_path):
+    from pearl_sim.common import PearlSimError
+    from pearl_sim.record_metaworld import record
+
+    def starts(ds_dir):
+        ds = read_lerobot_dataset(ds_dir)
+        state = np.stack(ds["data"].column("observation.state").to_numpy(zero_copy_only=False))
+        first = ds["data"].column("frame_index").to_numpy() == 0
+        return state[first, :3]
+
+    record(["reach-v3"], 2, 0, 32, tmp_path / "plain")
+    rep = record(["reach-v3"], 2, 0, 32, tmp_path / "a", start_noise=0.05)
+    assert rep["start_noise"] == 0.05
+    plain, a = starts(tmp_path / "plain"), starts(tmp_path / "a")
+    np.testing.assert_allclose(plain[0], plain[1], atol=1e-6)  # Meta-World's own fixed start
+    off = a - plain
+    assert np.all(np.abs(off) <= 0.05 + 0.01)  # within the noise (the mocap settles to ~mm)
+    assert np.linalg.norm(off[0]) > 0.005 and np.linalg.norm(off[0] - off[1]) > 0.005
+    record(["reach-v3"], 2, 0, 32, tmp_path / "b", start_noise=0.05)
+    np.testing.assert_array_equal(starts(tmp_path / "b"), a)  # same seed, same starts
+    with pytest.raises(PearlSimError, match="start-noise"):
+        record(["reach-v3"], 1, 0, 32, tmp_path / "bad", start_noise=0.5)
