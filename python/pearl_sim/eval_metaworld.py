@@ -30,6 +30,7 @@ from .metaworld_env import (
     GOAL_MARKER_RADIUS,
     MAX_EPISODE_STEPS,
     MetaWorldSim,
+    expert_policy_for,
     instruction_for,
     proprio_from_obs,
 )
@@ -52,9 +53,13 @@ def metaworld_request(frame, prompt: str, reset: bool, history: list[np.ndarray]
 
 
 def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, replan_steps: int, max_steps: int,
-                       record_video: bool = False, history_len: int = 0) -> dict[str, Any]:
+                       record_video: bool = False, history_len: int = 0, expert=None) -> dict[str, Any]:
+    """One closed-loop episode. With `expert` (a scripted Meta-World policy), each query's first
+    action is also compared with what the expert would do in the same state: the on-policy
+    action error, which a held-out loss on the expert's own states cannot show."""
     sim.reset(episode)
     success, steps, queries, infer_ms = False, 0, 0, []
+    expert_sq: list[float] = []
     closest = float("inf")  # Meta-World's success distance (`obj_to_target`): how near a failure came
     frames: list[np.ndarray] = []
     states: list[np.ndarray] = []
@@ -68,6 +73,9 @@ def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, rep
         chunk = infer(policy, metaworld_request(frame, prompt, reset=(queries == 0), history=history), 4)
         infer_ms.append((time.perf_counter() - t) * 1000.0)
         queries += 1
+        if expert is not None:
+            want = np.clip(np.asarray(expert.get_action(sim.last_obs), dtype=np.float64), -1.0, 1.0)
+            expert_sq.append(float(np.mean((np.clip(chunk[0], -1.0, 1.0) - want) ** 2)))
         n = len(chunk) if replan_steps <= 0 else min(replan_steps, len(chunk))
         for i, a in enumerate(chunk[:n]):
             raw, ok, truncated = sim.step(a)
@@ -85,7 +93,8 @@ def run_policy_episode(sim: MetaWorldSim, policy, prompt: str, episode: int, rep
                 break
     return {"episode": episode, "success": success, "steps": steps, "queries": queries,
             "mean_infer_ms": float(np.mean(infer_ms)) if infer_ms else None,
-            "min_obj_to_target": closest if np.isfinite(closest) else None, "frames": frames}
+            "min_obj_to_target": closest if np.isfinite(closest) else None,
+            "expert_action_mse": float(np.mean(expert_sq)) if expert_sq else None, "frames": frames}
 
 
 def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, image_size: int, replan_steps: int,
@@ -97,6 +106,7 @@ def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, i
     if max_steps <= 0 or max_steps > MAX_EPISODE_STEPS:
         raise PearlSimError(f"--max-steps must be in [1, {MAX_EPISODE_STEPS}]")
     prompts = {t: instruction_for(t, goal_color) for t in tasks}
+    experts = {t: expert_policy_for(t) for t in tasks}
     policy = connect_policy(host, port)
     try:
         metadata = policy.get_server_metadata()
@@ -117,7 +127,7 @@ def evaluate(host: str, port: int, tasks: list[str], episodes: int, seed: int, i
                 for e in range(episodes):
                     r = run_policy_episode(sim, policy, prompts[task], e, replan_steps, max_steps,
                                            record_video=video_dir is not None,
-                                           history_len=history_len_of(metadata))
+                                           history_len=history_len_of(metadata), expert=experts[task])
                     frames = r.pop("frames")
                     if video_dir is not None:
                         p = save_video(frames, Path(video_dir) / f"{task}_ep{e:03d}_{'ok' if r['success'] else 'fail'}",

@@ -43,6 +43,7 @@ def test_eval_metaworld_protocol(tmp_path):
     # zero actions: the hand stays where it started, far from the goal (reach's tolerance: 5 cm)
     for ep in t["episodes"]:
         assert ep["min_obj_to_target"] > 0.05
+        assert ep["expert_action_mse"] > 0.01  # zeros, where the expert moves toward the goal
 
 
 @requires_metaworld
@@ -146,6 +147,8 @@ def test_replaying_a_recording_through_the_evaluator_succeeds(tmp_path):
     assert ep["success"] is True
     assert ep["steps"] <= len(actions) - 10 + 1  # success at the same step as in the recording
     assert ep["min_obj_to_target"] <= 0.05  # the puck reached push-v3's 5 cm tolerance
+    # replaying the expert's own actions in its own states: on-policy error ~0 (float32 storage)
+    assert ep["expert_action_mse"] < 1e-6
 
 
 @requires_metaworld
