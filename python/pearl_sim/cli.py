@@ -43,6 +43,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--start-noise", type=float, default=0.0,
                    help="move the hand's start by uniform [-S, S] m per axis (seeded); the hand's path then no "
                         "longer tells the goal, so the policy must see it")
+    r.add_argument("--expert-labels", action="store_true",
+                   help="with --action-noise: record the expert's own action as the label of each state while "
+                        "executing the noisy one (DART); default: the executed action")
     r.add_argument("--out", required=True, type=Path)
     r.add_argument("--overwrite", action="store_true", help="replace a non-empty --out")
 
@@ -122,7 +125,8 @@ def main(argv: list[str] | None = None) -> int:
                          max_steps=args.max_steps,
                          post_success_steps=args.post_success_steps,
                          max_attempts_factor=args.max_attempts_factor, action_noise=args.action_noise,
-                         start_noise=args.start_noise, overwrite=args.overwrite)
+                         start_noise=args.start_noise, expert_labels=args.expert_labels,
+                         overwrite=args.overwrite)
             print(json.dumps({k: v for k, v in rep.items() if k != "tasks"}, indent=1))
             for t, r in rep["tasks"].items():
                 print(f"{t}: kept {r['kept']}/{r['attempts']} attempts, mean length {r['mean_length']}, "

@@ -38,14 +38,16 @@ def metaworld_features(image_size: int) -> dict[str, dict]:
 
 def run_expert_episode(sim: MetaWorldSim, policy, episode: int, max_steps: int, post_success_steps: int,
                        action_noise: float = 0.0, rng: np.random.Generator | None = None,
-                       hand_offset: np.ndarray | None = None) -> tuple[dict[str, np.ndarray], bool]:
+                       hand_offset: np.ndarray | None = None,
+                       expert_labels: bool = False) -> tuple[dict[str, np.ndarray], bool]:
     """Roll out the scripted expert; frame t = (observation before the step, action taken at t)."""
     obs = sim.reset(episode, hand_offset)
     images, wrists, states, actions = [], [], [], []
     success_at = None
     for t in range(max_steps):
         frame = sim.observe()
-        a = np.asarray(policy.get_action(obs), dtype=np.float64)
+        expert = np.asarray(policy.get_action(obs), dtype=np.float64)
+        a = expert
         if action_noise > 0.0:
             assert rng is not None
             a = a + rng.normal(0.0, action_noise, size=a.shape)
@@ -53,7 +55,8 @@ def run_expert_episode(sim: MetaWorldSim, policy, episode: int, max_steps: int, 
         images.append(frame.image)
         wrists.append(frame.wrist_image)
         states.append(frame.state)
-        actions.append(a)
+        # DART (Laskey et al. 2017): execute the noisy action, label the state with the expert's.
+        actions.append(np.clip(expert, -1.0, 1.0).astype(np.float32) if expert_labels else a)
         obs, success, truncated = sim.step(a)
         if success and success_at is None:
             success_at = t
@@ -68,7 +71,7 @@ def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Pat
            max_steps: int = MAX_EPISODE_STEPS, post_success_steps: int = 10, max_attempts_factor: float = 2.0,
            action_noise: float = 0.0, overwrite: bool = False,
            goal_marker: float = GOAL_MARKER_RADIUS, goal_color: str = DEFAULT_GOAL_COLOR,
-           start_noise: float = 0.0) -> dict[str, Any]:
+           start_noise: float = 0.0, expert_labels: bool = False) -> dict[str, Any]:
     if not tasks:
         raise PearlSimError("no tasks given")
     if episodes <= 0:
@@ -77,13 +80,16 @@ def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Pat
         raise PearlSimError(f"--max-steps must be in [1, {MAX_EPISODE_STEPS}]")
     if action_noise < 0:
         raise PearlSimError("--action-noise must be >= 0")
+    if expert_labels and action_noise == 0.0:
+        raise PearlSimError("--expert-labels needs --action-noise > 0 (without noise they are the actions)")
     if not 0.0 <= start_noise <= MAX_START_NOISE:
         raise PearlSimError(f"--start-noise must be in [0, {MAX_START_NOISE}] m")
     instructions = {t: instruction_for(t, goal_color) for t in tasks}  # fail fast on unknown tasks
     policies = {t: expert_policy_for(t) for t in tasks}
     writer: LeRobotWriter | None = None
     report: dict[str, Any] = {"seed": seed, "image_size": image_size, "camera": camera, "goal_marker": goal_marker,
-                              "goal_color": goal_color, "start_noise": start_noise, "tasks": {}}
+                              "goal_color": goal_color, "start_noise": start_noise,
+                              "action_noise": action_noise, "expert_labels": expert_labels, "tasks": {}}
     t0 = time.time()
     total_steps = 0
     max_attempts = max(episodes, int(np.ceil(episodes * max_attempts_factor)))
@@ -105,7 +111,7 @@ def record(tasks: list[str], episodes: int, seed: int, image_size: int, out: Pat
             while kept < episodes and attempts < max_attempts:
                 offset = start_rng.uniform(-start_noise, start_noise, size=3) if start_rng is not None else None
                 data, ok = run_expert_episode(sim, policies[task], attempts, max_steps, post_success_steps,
-                                              action_noise, rng, offset)
+                                              action_noise, rng, offset, expert_labels)
                 steps_task += len(data["action"])
                 if ok:
                     writer.add_episode(data, instructions[task])

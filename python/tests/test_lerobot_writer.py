@@ -205,3 +205,26 @@ def test_start_noise_moves_the_hand_start_within_bounds_and_is_seeded(tmp_path):
     np.testing.assert_array_equal(starts(tmp_path / "b"), a)  # same seed, same starts
     with pytest.raises(PearlSimError, match="start-noise"):
         record(["reach-v3"], 1, 0, 32, tmp_path / "bad", start_noise=0.5)
+
+
+@requires_metaworld
+def test_expert_labels_keep_the_noisy_path_and_label_it_with_the_expert(tmp_path):
+    from pearl_sim.common import PearlSimError
+    from pearl_sim.record_metaworld import record
+
+    def arrays(ds_dir):
+        t = read_lerobot_dataset(ds_dir)["data"]
+        col = lambda k: np.stack(t.column(k).to_numpy(zero_copy_only=False))
+        return col("observation.state"), col("action")
+
+    record(["reach-v3"], 1, 0, 32, tmp_path / "noisy", action_noise=0.3)
+    rep = record(["reach-v3"], 1, 0, 32, tmp_path / "dart", action_noise=0.3, expert_labels=True)
+    assert rep["expert_labels"] is True and rep["action_noise"] == 0.3
+    s_noisy, a_noisy = arrays(tmp_path / "noisy")
+    s_dart, a_dart = arrays(tmp_path / "dart")
+    np.testing.assert_array_equal(s_dart, s_noisy)  # same noise stream: the same executed path
+    assert np.abs(a_dart - a_noisy)[:, :3].mean() > 0.1  # the labels are not the executed actions
+    # the expert's labels are smooth along the path; the executed actions carry the noise
+    assert np.abs(np.diff(a_dart[:, :3], axis=0)).mean() < 0.5 * np.abs(np.diff(a_noisy[:, :3], axis=0)).mean()
+    with pytest.raises(PearlSimError, match="expert-labels"):
+        record(["reach-v3"], 1, 0, 32, tmp_path / "bad", expert_labels=True)
