@@ -45,6 +45,12 @@ pub struct TrainingConfig {
     /// paper trains everything in SFT).
     #[serde(default)]
     pub refinement_only: bool,
+    /// Weight of the auxiliary future readout (not in the paper; `refine::future_readout`):
+    /// `lambda * (1/K) sum_k MSE(readout(s_k), a*)`, the readout reading each round's imagined
+    /// future through a stop-gradient. 0 (the default, and every config written before the
+    /// field) builds no readout.
+    #[serde(default)]
+    pub lambda_future_readout: f64,
 }
 
 fn oft_augmentation() -> bool {
@@ -68,6 +74,7 @@ impl TrainingConfig {
             train_backbone: false,
             augment: true,
             refinement_only: false,
+            lambda_future_readout: 0.0,
         }
     }
 }
@@ -203,6 +210,10 @@ impl PearlConfig {
                 r.dim,
                 r.heads
             );
+        }
+        let l = self.training.lambda_future_readout;
+        if !(l.is_finite() && l >= 0.0) {
+            anyhow::bail!("training.lambda_future_readout {l}: use a finite weight >= 0");
         }
         if r.k > r.timesteps.len() {
             anyhow::bail!(

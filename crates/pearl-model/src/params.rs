@@ -58,7 +58,8 @@ pub fn sft_trainable(
 
 /// CRG-PRL (App. B.1, Table 7): only RefineNet and FutureEncoder are updated.
 pub fn trainable_rl(name: &str) -> bool {
-    name.starts_with("refine_net.") || name.starts_with("future_encoder.")
+    (name.starts_with("refine_net.") || name.starts_with("future_encoder."))
+        && !crate::refine::future_readout::is_readout(name)
 }
 
 /// The bucket of `pearl info` a weight belongs to.

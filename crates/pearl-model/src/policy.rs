@@ -15,6 +15,7 @@ use crate::proprio::ProprioEncoder;
 use crate::refine::composer::WorldQueryComposer;
 use crate::refine::future_control::{FutureControl, KnownFuture};
 use crate::refine::future_encoder::FutureEncoder;
+use crate::refine::future_readout::FutureReadout;
 use crate::refine::refine_net::RefineNet;
 use crate::refine::rollout::{RefineTrace, RefinementLoop};
 use crate::refine::schedule::RefineSchedule;
@@ -44,6 +45,17 @@ pub struct ForwardOptions {
     pub train: bool,
     /// Add the initial plan noise (App. A). On in training and, as in the paper, at inference.
     pub plan_noise: bool,
+}
+
+impl ForwardOptions {
+    /// K rounds with the initial plan noise, as in training and, per the paper, at inference.
+    pub fn noisy(k: usize, train: bool) -> Self {
+        Self {
+            k,
+            train,
+            plan_noise: true,
+        }
+    }
 }
 
 /// Action chunk and the full refinement trace.
@@ -109,6 +121,16 @@ impl PearlPolicy {
             detach_trunk: r.detach_trunk,
             future_control: r.future_control,
             future_bank: Default::default(),
+            future_readout: (cfg.training.lambda_future_readout > 0.0)
+                .then(|| {
+                    FutureReadout::new(
+                        r.dim,
+                        cfg.action_head.horizon,
+                        cfg.action_head.action_dim,
+                        vb.pp("future_encoder").pp("readout"),
+                    )
+                })
+                .transpose()?,
         };
         Ok(Self {
             cfg: cfg.clone(),

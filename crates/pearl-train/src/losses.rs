@@ -205,6 +205,20 @@ pub fn align_loss(q_list: &[Tensor], q_star: &Tensor) -> Result<Tensor> {
     sum.affine(1.0 / q_list.len() as f64, 0.0)
 }
 
+/// The auxiliary future-readout term (not in the paper; `pearl_model::refine::future_readout`):
+/// `(1/K) sum_k MSE(readout(s_k), a*)` over the chunks read from each round's imagined future.
+/// No rounds (K = 0, or no readout) gives 0.
+pub fn future_readout_loss(reads: &[Tensor], a_star: &Tensor) -> Result<Tensor> {
+    if reads.is_empty() {
+        return Tensor::zeros((), a_star.dtype(), a_star.device());
+    }
+    let terms = reads
+        .iter()
+        .map(|r| action_mse(&r.to_dtype(a_star.dtype())?, a_star))
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::stack(&terms, 0)?.mean_all()
+}
+
 /// Components of the SFT objective. `mse`, `dct`, `align` are the raw (unweighted) terms;
 /// `total` is Eq. (L_SFT) and is what to call `backward` on.
 #[derive(Clone, Debug)]

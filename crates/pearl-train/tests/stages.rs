@@ -1187,6 +1187,29 @@ fn sft_starts_from_a_finished_run_with_init() -> anyhow::Result<()> {
     assert_eq!(trained.proprio.history, 2);
     assert!(!trained.training.train_backbone);
 
+    // `--lambda-future-readout`: a K = 0 run has no readout, so it starts fresh; the loss term is
+    // logged, the checkpoint keeps the head, and the policy acts from it.
+    let fr = tmp.path().join("k2_future_readout");
+    train(
+        &args(&data, &fr, 2),
+        &SftOptions {
+            lambda_future_readout: Some(1.0),
+            ..o.clone()
+        },
+    )?;
+    assert!(weights(&base)?
+        .keys()
+        .all(|k| !pearl_model::refine::future_readout::is_readout(k)));
+    assert!(weights(&fr)?
+        .keys()
+        .any(|k| pearl_model::refine::future_readout::is_readout(k)));
+    let m = pearl_train::metrics::read_metrics(&fr.join("metrics.jsonl"))?;
+    assert!(m.iter().all(|r| r
+        .get("future_readout")
+        .is_some_and(|v| v.is_finite() && v > 0.0)));
+    let (_, chunk) = act_on_grey_frames(&fr)?;
+    assert!(chunk.iter().flatten().all(|x| x.is_finite()));
+
     // `--refinement-only`: the rounds' modules move, the rest of the policy stays as loaded.
     let ro = tmp.path().join("k2_refinement_only");
     // (Two steps: the warm-up's rate at step 0 is 0.)

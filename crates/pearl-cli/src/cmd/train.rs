@@ -113,6 +113,11 @@ pub struct TrainArgs {
     /// default: the preset's, 1). 0 trains the rounds on the action losses alone.
     #[arg(long)]
     pub lambda_align: Option<f64>,
+    /// Weight of the auxiliary future readout (not in the paper; docs/training.md): a linear
+    /// head reads the chunk from each round's future summary s_k, through a stop-gradient at
+    /// the imagined future, teaching the FutureEncoder to read it. 0 (default): no readout.
+    #[arg(long)]
+    pub lambda_future_readout: Option<f64>,
     /// The refinement rounds read the trunk (z_vis, z_k) through a stop-gradient, so the action
     /// loss reaches the trunk only along z_K's identity path (an ablation control).
     #[arg(long)]
@@ -236,6 +241,7 @@ pub fn run_sft(x: TrainArgs) -> anyhow::Result<()> {
             .transpose()?,
         zero_out_proj: x.refine_out_init.as_deref().map(|v| v == "zeros"),
         lambda_align: x.lambda_align,
+        lambda_future_readout: x.lambda_future_readout,
         detach_trunk: x.detach_trunk.then_some(true),
         fixed_rollout_template: x.fixed_rollout_template.then_some(true),
         future_patch: x.future_patch,

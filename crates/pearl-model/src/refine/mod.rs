@@ -6,12 +6,14 @@
 //! - world model call `o_k = WM_frozen(q_k; eps_o)`: `pearl_world_model`.
 //! - [`future_encoder`]: `s_k = FutureEncoder(o_k)`.
 //! - [`refine_net`]: `delta_k = RefineNet(z_k, s_k, e_k)`.
+//! - [`future_readout`]: an auxiliary chunk readout from `s_k` (not in the paper; training only).
 //! - [`rollout`]: the loop itself and its per-round trace.
 
 pub mod composer;
 pub mod diagnostics;
 pub mod future_control;
 pub mod future_encoder;
+pub mod future_readout;
 pub mod refine_net;
 pub mod rollout;
 pub mod schedule;

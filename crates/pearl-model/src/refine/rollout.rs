@@ -8,6 +8,7 @@ use pearl_world_model::{LatentWorldModel, RolloutNoise};
 use super::composer::WorldQueryComposer;
 use super::future_control::{FutureBank, FutureControl};
 use super::future_encoder::{FutureEncoder, FutureSummary};
+use super::future_readout::FutureReadout;
 use super::refine_net::RefineNet;
 use super::schedule::RefineSchedule;
 
@@ -60,6 +61,8 @@ pub struct RefinementLoop {
     pub future_control: FutureControl,
     /// Recent inference-time futures, for `FutureControl::Shuffled` at batch 1.
     pub future_bank: FutureBank,
+    /// The auxiliary chunk readout from `s_k` (`TrainingConfig::lambda_future_readout > 0`).
+    pub future_readout: Option<FutureReadout>,
 }
 
 impl RefinementLoop {
@@ -113,6 +116,20 @@ impl RefinementLoop {
     pub fn summarize(&self, o_k: &Tensor, train: bool) -> Result<FutureSummary> {
         self.future_encoder
             .forward_t(&patchify(o_k, self.patch)?, train)
+    }
+
+    /// The chunk the future readout reads from each round's imagined future `o_k`, through a
+    /// stop-gradient at `o_k` (`super::future_readout`): one (B, H, action_dim) per round; empty
+    /// without a readout or at K = 0.
+    pub fn read_futures(&self, trace: &RefineTrace, train: bool) -> Result<Vec<Tensor>> {
+        let Some(readout) = &self.future_readout else {
+            return Ok(vec![]);
+        };
+        trace
+            .rounds
+            .iter()
+            .map(|r| readout.forward(&self.summarize(&r.o.detach(), train)?.pooled))
+            .collect()
     }
 
     /// The residual policy mean `mu(x_k) = RefineNet(z_k, s_k, e_k)` at state

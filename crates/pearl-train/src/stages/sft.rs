@@ -10,6 +10,7 @@ use pearl_model::checkpoint::{self, FrozenSources, Manifest, STATS_FILE, TOKENIZ
 use pearl_model::params::{sft_rule, sft_trainable};
 use pearl_model::policy::build_world_model;
 use pearl_model::refine::diagnostics::{round_magnitudes, PlanSensitivity, RoundMagnitudes};
+use pearl_model::refine::future_readout::is_readout;
 use pearl_model::refine::{FutureControl, RefineMemory};
 use pearl_model::{ForwardOptions, PearlConfig, PearlPolicy, PolicyInput};
 use pearl_nn::rng::Rng;
@@ -18,7 +19,7 @@ use pearl_nn::store::ParamStore;
 use super::runner::{checkpoint_dir, Optimisation, Stage, StepLoss};
 use super::world_model::{stage_file, WORLD_MODEL_FILE};
 use super::StageArgs;
-use crate::losses::{sft_objective, LossWeights};
+use crate::losses::{future_readout_loss, sft_objective, LossWeights};
 
 /// What `pearl train` sets beside the run: the frozen world model and config overrides.
 #[derive(Clone, Debug)]
@@ -53,6 +54,8 @@ pub struct SftOptions {
     /// Weight of the teacher-alignment loss (paper Tables 9 / 10: 1 on LIBERO, 8 on RoboCasa;
     /// 0 turns it off, an ablation).
     pub lambda_align: Option<f64>,
+    /// Weight of the auxiliary future readout (`TrainingConfig::lambda_future_readout`).
+    pub lambda_future_readout: Option<f64>,
     /// Patch size of both vision towers (their token grid follows it).
     pub vision_patch: Option<usize>,
     /// Proprio states per query P (the data's history window and the encoder's input follow it).
@@ -82,6 +85,7 @@ impl Default for SftOptions {
             fixed_rollout_template: None,
             future_patch: None,
             lambda_align: None,
+            lambda_future_readout: None,
             vision_patch: None,
             proprio_history: None,
             refinement_only: None,
@@ -156,6 +160,12 @@ pub fn train(args: &StageArgs, o: &SftOptions) -> anyhow::Result<()> {
             anyhow::bail!("--lambda-align {l}: use a finite weight >= 0");
         }
         cfg.training.lambda_align = l;
+    }
+    if let Some(l) = o.lambda_future_readout {
+        if !(l.is_finite() && l >= 0.0) {
+            anyhow::bail!("--lambda-future-readout {l}: use a finite weight >= 0");
+        }
+        cfg.training.lambda_future_readout = l;
     }
     if let Some(p) = o.vision_patch {
         set_vision_patch(&mut cfg, p)?;
@@ -375,7 +385,9 @@ impl SftStage {
             )?;
         }
         if let Some((w, _)) = &init {
-            store.require_loaded(sft_rule(cfg), &w.display().to_string())?;
+            // A future readout is a training head the run it starts from need not have had.
+            let rule = sft_rule(cfg);
+            store.require_loaded(|n| rule(n) && !is_readout(n), &w.display().to_string())?;
         }
         let frozen = FrozenSources {
             backbone: vec![],
@@ -408,23 +420,19 @@ impl SftStage {
         Ok(self.policy.plan_sensitivity(&self.input(b)?, rng)?)
     }
 
+    /// Eq. (L_SFT), plus `lambda_future_readout` times the future-readout term where the policy
+    /// has a readout (its raw value is the third element).
     fn objective(
         &self,
         b: &BatchTensors,
         step: u64,
         rng: &mut Rng,
         train: bool,
-    ) -> anyhow::Result<(crate::losses::SftLoss, RoundMagnitudes)> {
+    ) -> anyhow::Result<(crate::losses::SftLoss, RoundMagnitudes, Option<Tensor>)> {
         let input = self.input(b)?;
-        let out = self.policy.forward(
-            &input,
-            ForwardOptions {
-                k: self.cfg.refine.k,
-                train,
-                plan_noise: true,
-            },
-            rng,
-        )?;
+        let out =
+            self.policy
+                .forward(&input, ForwardOptions::noisy(self.cfg.refine.k, train), rng)?;
         let q_star = self
             .policy
             .teacher_condition(&b.teacher)?
@@ -437,7 +445,7 @@ impl SftStage {
             .iter()
             .map(f32)
             .collect::<candle_core::Result<Vec<_>>>()?;
-        let loss = sft_objective(
+        let mut loss = sft_objective(
             step,
             &f32(&out.actions)?,
             &b.actions,
@@ -445,9 +453,42 @@ impl SftStage {
             &q_star,
             &self.weights,
         )?;
+        let refine = self.policy.refinement();
+        let readout = match &refine.future_readout {
+            Some(_) if !out.trace.rounds.is_empty() => {
+                let reads = refine.read_futures(&out.trace, train)?;
+                let r = future_readout_loss(&reads, &b.actions)?;
+                let lambda = self.cfg.training.lambda_future_readout;
+                loss.total = (&loss.total + r.affine(lambda, 0.0)?)?;
+                Some(r)
+            }
+            _ => None,
+        };
+        Ok((loss, round_magnitudes(refine, &out.trace)?, readout))
+    }
+
+    /// Held-out error of the future readout on batch `b` (its own chunk), and against the next
+    /// row's chunk: how much of the chunk the readout finds in each row's own imagined future,
+    /// against a chunk of the same data that the future does not show.
+    fn readout_errors(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<(f64, f64)> {
+        let out = self.policy.forward(
+            &self.input(b)?,
+            ForwardOptions::noisy(self.cfg.refine.k, false),
+            rng,
+        )?;
+        let reads = self.policy.refinement().read_futures(&out.trace, false)?;
+        let rows = b.actions.dim(0)?;
+        let next = Tensor::cat(
+            &[
+                &b.actions.narrow(0, 1, rows - 1)?,
+                &b.actions.narrow(0, 0, 1)?,
+            ],
+            0,
+        )?;
+        let f = |t: Tensor| t.to_dtype(DType::F64)?.to_scalar::<f64>();
         Ok((
-            loss,
-            round_magnitudes(self.policy.refinement(), &out.trace)?,
+            f(future_readout_loss(&reads, &b.actions)?)?,
+            f(future_readout_loss(&reads, &next)?)?,
         ))
     }
 
@@ -467,7 +508,7 @@ impl Stage for SftStage {
         checkpoint::WEIGHTS_FILE
     }
     fn loss(&self, b: &BatchTensors, step: u64, rng: &mut Rng) -> anyhow::Result<StepLoss> {
-        let (l, m) = self.objective(b, step, rng, true)?;
+        let (l, m, readout) = self.objective(b, step, rng, true)?;
         let mut terms: Vec<(String, f64)> = l
             .scalars()?
             .into_iter()
@@ -475,6 +516,12 @@ impl Stage for SftStage {
             .map(|(k, v)| (k.to_string(), v))
             .collect();
         terms.push(("omega".into(), l.omega));
+        if let Some(r) = readout {
+            terms.push((
+                "future_readout".into(),
+                r.to_dtype(DType::F64)?.to_scalar::<f64>()?,
+            ));
+        }
         let mut out = StepLoss::new(l.total, terms);
         out.lists = vec![
             ("beta".into(), m.beta),
@@ -485,7 +532,7 @@ impl Stage for SftStage {
     }
     fn val_loss(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64> {
         // Validation reports the action MSE on held-out episodes (the quantity that matters).
-        let (l, _) = self.objective(b, u64::MAX, rng, false)?;
+        let (l, _, _) = self.objective(b, u64::MAX, rng, false)?;
         Ok(l.mse.to_dtype(DType::F64)?.to_scalar::<f64>()?)
     }
     /// `plan_sensitivity` of round 0 and the edit spread of the K rounds on the first held-out
@@ -505,17 +552,26 @@ impl Stage for SftStage {
         let es = self
             .policy
             .edit_spread(&self.input(b)?, self.cfg.refine.k, rng)?;
-        Ok(vec![
-            ("plan_sensitivity".into(), ps.ratio),
-            ("plan_swap_rms".into(), ps.plan_swap_rms),
-            ("anchor_swap_rms".into(), ps.anchor_swap_rms),
-            ("edit_rms".into(), es.edit_rms),
-            ("edit_template_rms".into(), es.template_rms),
-            ("edit_noise_ratio".into(), es.noise_ratio),
-            ("future_template_rms".into(), es.future_template_rms),
-            ("summary_template_rms".into(), es.summary_template_rms),
-            ("edit_future_share".into(), es.future_share),
-        ])
+        let mut readout = vec![];
+        if self.policy.refinement().future_readout.is_some() {
+            let (own, other) = self.readout_errors(b, rng)?;
+            readout.push(("future_readout_mse".into(), own));
+            readout.push(("future_readout_mismatched_mse".into(), other));
+        }
+        Ok(readout
+            .into_iter()
+            .chain(vec![
+                ("plan_sensitivity".into(), ps.ratio),
+                ("plan_swap_rms".into(), ps.plan_swap_rms),
+                ("anchor_swap_rms".into(), ps.anchor_swap_rms),
+                ("edit_rms".into(), es.edit_rms),
+                ("edit_template_rms".into(), es.template_rms),
+                ("edit_noise_ratio".into(), es.noise_ratio),
+                ("future_template_rms".into(), es.future_template_rms),
+                ("summary_template_rms".into(), es.summary_template_rms),
+                ("edit_future_share".into(), es.future_share),
+            ])
+            .collect())
     }
     fn save(&self, dir: &Path, step: u64) -> anyhow::Result<()> {
         checkpoint::save(

@@ -395,11 +395,7 @@ impl Stage for RlStage {
     fn val_loss(&self, b: &BatchTensors, rng: &mut Rng) -> anyhow::Result<f64> {
         let out = self.policy.forward(
             &prompt_input(b, self.bos_id, self.pad_id)?,
-            ForwardOptions {
-                k: self.cfg.refine.k,
-                train: false,
-                plan_noise: true,
-            },
+            ForwardOptions::noisy(self.cfg.refine.k, false),
             rng,
         )?;
         Ok(action_mse(&out.actions, &b.actions)?
