@@ -131,6 +131,7 @@ impl PearlPolicy {
                     )
                 })
                 .transpose()?,
+            write_back_scale: 1.0,
         };
         Ok(Self {
             cfg: cfg.clone(),
@@ -223,10 +224,33 @@ impl PearlPolicy {
         opts: ForwardOptions,
         rng: &mut Rng,
     ) -> Result<PolicyOutput> {
-        let mut lp = self.refine.clone();
-        lp.future_control = control;
-        lp.future_bank = Default::default();
+        self.forward_under_scaled(control, 1.0, input, opts, rng)
+    }
+
+    /// [`Self::forward_under`] with every write-back `w_k delta_k` multiplied by `scale`: whether
+    /// the direction of the rounds' edit helps the actions at another size (`pearl wm-eval
+    /// --policy`; 0 runs the rounds and keeps `z_0`, 1 is the paper's write-back).
+    pub fn forward_under_scaled(
+        &self,
+        control: FutureControl,
+        scale: f64,
+        input: &PolicyInput,
+        opts: ForwardOptions,
+        rng: &mut Rng,
+    ) -> Result<PolicyOutput> {
+        let lp = self.loop_variant(|lp| {
+            lp.future_control = control;
+            lp.write_back_scale = scale;
+        });
         self.forward_with(&lp, input, opts, rng)
+    }
+
+    /// A copy of the refinement loop changed by `edit`, with an empty future bank.
+    fn loop_variant(&self, edit: impl FnOnce(&mut RefinementLoop)) -> RefinementLoop {
+        let mut lp = self.refine.clone();
+        edit(&mut lp);
+        lp.future_bank = Default::default();
+        lp
     }
 
     fn forward_with(

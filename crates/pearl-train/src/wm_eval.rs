@@ -87,7 +87,15 @@ pub struct WmEvalReport {
     pub action_mse_imagined: Option<f64>,
     pub action_mse_zeros: Option<f64>,
     pub action_mse_real: Option<f64>,
+    /// `--policy` at its K > 0: `[scale, held-out action MSE]` with every write-back
+    /// `w_k delta_k` multiplied by `scale` (`EDIT_SCALES`; imagined future, the same draws as
+    /// `action_mse_imagined`, which scale 1 reproduces): does the edit's direction help at
+    /// another size? Scale 0 runs the rounds and keeps the initial plan.
+    pub action_mse_by_edit_scale: Option<Vec<[f64; 2]>>,
 }
+
+/// The write-back scales of `action_mse_by_edit_scale`.
+pub const EDIT_SCALES: [f64; 6] = [0.0, 1.0, 2.0, 4.0, 8.0, 16.0];
 
 /// Held-out frames, their real and imagined futures (for the figure).
 pub struct WmEvalFrames {
@@ -178,6 +186,7 @@ pub fn evaluate(
     let mut edit = (0.0, 0.0, 0usize);
     let mut chain = [0.0f64; 4];
     let mut actions = [0.0f64; 3];
+    let mut by_scale = [0.0f64; EDIT_SCALES.len()];
     let mut bar = crate::progress::TrainProgress::new(picked.len() as u64, 0);
     let mut done = 0u64;
     for (bi, chunk) in picked.chunks(cfg.batch_size.max(2)).enumerate() {
@@ -224,14 +233,10 @@ pub fn evaluate(
                 edit.0 += e.edit_rms.powi(2) * bsz as f64;
                 edit.1 += e.template_rms.powi(2) * bsz as f64;
                 edit.2 += bsz;
-                let ar = |control| -> anyhow::Result<f64> {
+                let ar = |control, scale: f64| -> anyhow::Result<f64> {
                     let mut r = Rng::derive(cfg.seed, &format!("wm-eval/actions/{bi}"));
-                    let opts = pearl_model::ForwardOptions {
-                        k,
-                        train: false,
-                        plan_noise: true,
-                    };
-                    let out = p.forward_under(control, &input, opts, &mut r)?;
+                    let opts = pearl_model::ForwardOptions::noisy(k, false);
+                    let out = p.forward_under_scaled(control, scale, &input, opts, &mut r)?;
                     let mse = (out.actions.to_dtype(DType::F32)? - &b.actions)?
                         .sqr()?
                         .mean_all()?
@@ -241,7 +246,10 @@ pub fn evaluate(
                 };
                 use pearl_model::refine::FutureControl as F;
                 for (acc, c) in actions.iter_mut().zip([F::Imagined, F::Zeros, F::Real]) {
-                    *acc += ar(c)?;
+                    *acc += ar(c, 1.0)?;
+                }
+                for (acc, &scale) in by_scale.iter_mut().zip(&EDIT_SCALES) {
+                    *acc += ar(F::Imagined, scale)?;
                 }
                 for (acc, v) in chain.iter_mut().zip([
                     e.future_template_rms,
@@ -324,6 +332,13 @@ pub fn evaluate(
         action_mse_imagined: (edit.2 > 0).then(|| actions[0] / edit.2 as f64),
         action_mse_zeros: (edit.2 > 0).then(|| actions[1] / edit.2 as f64),
         action_mse_real: (edit.2 > 0).then(|| actions[2] / edit.2 as f64),
+        action_mse_by_edit_scale: (edit.2 > 0).then(|| {
+            EDIT_SCALES
+                .iter()
+                .zip(&by_scale)
+                .map(|(&scale, &sum)| [scale, sum / edit.2 as f64])
+                .collect()
+        }),
     };
     Ok((report, WmEvalFrames { real, imagined }))
 }

@@ -114,6 +114,16 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
                 "held-out action MSE with the imagined future {i:.5} | a zero future {z:.5} | the recorded future {r:.5}"
             );
         }
+        if let Some(rows) = &report.action_mse_by_edit_scale {
+            let cells: Vec<String> = rows
+                .iter()
+                .map(|[scale, mse]| format!("x{scale}: {mse:.5}"))
+                .collect();
+            println!(
+                "held-out action MSE with the rounds' write-back scaled by {}",
+                cells.join(" | ")
+            );
+        }
     }
     Ok(())
 }

@@ -63,6 +63,9 @@ pub struct RefinementLoop {
     pub future_bank: FutureBank,
     /// The auxiliary chunk readout from `s_k` (`TrainingConfig::lambda_future_readout > 0`).
     pub future_readout: Option<FutureReadout>,
+    /// Factor on every write-back `w_k delta_k`: 1, the paper's schedule, everywhere but in
+    /// the `pearl wm-eval --policy` diagnostic of what a larger (or no) edit would do.
+    pub write_back_scale: f64,
 }
 
 impl RefinementLoop {
@@ -207,7 +210,12 @@ impl RefinementLoop {
                 candle_core::Error::Msg("K > 0 needs a rollout-noise template".into())
             })?;
             let r = self.round(wm, &z_vis_in, &q_anchor, &trunk(&z), k, noise, train)?;
-            z = self.schedule.write_back_update(&z, &r.delta, k)?;
+            z = if self.write_back_scale == 1.0 {
+                self.schedule.write_back_update(&z, &r.delta, k)?
+            } else {
+                let scaled = (&r.delta * self.write_back_scale)?;
+                self.schedule.write_back_update(&z, &scaled, k)?
+            };
             rounds.push(r);
         }
         Ok(RefineTrace {
