@@ -18,7 +18,9 @@ pub mod writer;
 
 pub use dataset::LeRobotDataset;
 pub use dataset_stats::{compute_dataset_stats, QuantileMode};
-pub use loader::{split_episodes, Batch, BatchTensors, InfiniteSampler, Loader, LoaderConfig};
+pub use loader::{
+    split_episodes, Batch, BatchTensors, EpisodePart, InfiniteSampler, Loader, LoaderConfig,
+};
 pub use meta::{EpisodeMeta, FeatureInfo, Info};
 pub use sample::{sample_indices, ImageMode, Sample, SampleBuffers, SampleBuilder, SampleSpec};
 pub use stats::{default_action_mask, BoundsQ99, FeatureStats, RunningStats};

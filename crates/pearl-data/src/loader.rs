@@ -142,6 +142,49 @@ pub fn split_episodes(n: usize, val_fraction: f64, seed: u64) -> (Vec<usize>, Ve
     (train, val)
 }
 
+/// Part `index` of `of` (1-based) of a list of training episodes (`--train-part 1/2`): every
+/// `of`-th episode starting at the `index`-th, so a recording made task by task stays balanced
+/// across tasks. Two runs on parts 1/2 and 2/2 of one split see disjoint episodes under the same
+/// statistics and validation set, e.g. a trunk trained on one half and the refinement rounds on
+/// the trunk's held-out errors on the other.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct EpisodePart {
+    pub index: usize,
+    pub of: usize,
+}
+
+impl EpisodePart {
+    /// `I/N` with `1 <= I <= N`.
+    pub fn parse(s: &str) -> std::result::Result<Self, String> {
+        let bad = || format!("`{s}`: expected I/N with 1 <= I <= N, e.g. 1/2");
+        let (i, n) = s.split_once('/').ok_or_else(bad)?;
+        let (index, of) = (
+            i.trim().parse::<usize>().map_err(|_| bad())?,
+            n.trim().parse::<usize>().map_err(|_| bad())?,
+        );
+        if index == 0 || index > of {
+            return Err(bad());
+        }
+        Ok(Self { index, of })
+    }
+
+    /// The episodes of this part, in their order.
+    pub fn select(&self, episodes: &[usize]) -> Vec<usize> {
+        episodes
+            .iter()
+            .copied()
+            .skip(self.index - 1)
+            .step_by(self.of)
+            .collect()
+    }
+}
+
+impl std::fmt::Display for EpisodePart {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "{}/{}", self.index, self.of)
+    }
+}
+
 /// Global rows of the given episode positions.
 pub fn rows_of_episodes(ds: &crate::LeRobotDataset, episode_positions: &[usize]) -> Vec<usize> {
     episode_positions
@@ -377,6 +420,20 @@ impl Drop for Loader {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn episode_parts_partition_the_training_episodes() {
+        let eps: Vec<usize> = vec![0, 2, 3, 5, 8, 9, 11];
+        let a = EpisodePart::parse("1/2").unwrap().select(&eps);
+        let b = EpisodePart::parse(" 2 / 2 ").unwrap().select(&eps);
+        assert_eq!(a, vec![0, 3, 8, 11]);
+        assert_eq!(b, vec![2, 5, 9]);
+        assert_eq!(EpisodePart::parse("1/1").unwrap().select(&eps), eps);
+        assert_eq!(EpisodePart::parse("3/3").unwrap().to_string(), "3/3");
+        for bad in ["0/2", "3/2", "1", "a/2", "1/0", ""] {
+            assert!(EpisodePart::parse(bad).is_err(), "{bad}");
+        }
+    }
 
     #[test]
     fn split_is_seeded_and_disjoint() {

@@ -257,6 +257,68 @@ fn sft_with_the_full_backbone_trains_and_saves_it() -> anyhow::Result<()> {
     Ok(())
 }
 
+/// `--train-part`: parts 1/2 and 2/2 split the training episodes into disjoint halves under the
+/// same validation episodes and statistics (so `--init` across them is accepted); a resume
+/// onto another part, or a part with no episode, is refused.
+#[test]
+fn train_parts_are_disjoint_halves_of_one_split() -> anyhow::Result<()> {
+    let (tmp, data) = fresh_dataset()?;
+    let part = |s: &str| pearl_data::EpisodePart::parse(s).map_err(anyhow::Error::msg);
+    let all = setup(
+        &args(&data, &tmp.path().join("all"), 2),
+        &tmp.path().join("all"),
+    )?;
+    let mut halves = vec![];
+    for p in ["1/2", "2/2"] {
+        let mut a = args(&data, &tmp.path().join(p.replace('/', "of")), 2);
+        a.train_part = Some(part(p)?);
+        let d = setup(&a, &a.out)?;
+        assert_eq!(
+            d.val_rows, all.val_rows,
+            "{p}: the same validation episodes"
+        );
+        for f in ["dataset_statistics.json", "tokenizer.json"] {
+            assert_eq!(
+                std::fs::read(a.out.join(f))?,
+                std::fs::read(tmp.path().join("all").join(f))?,
+                "{p}: {f}"
+            );
+        }
+        assert!(!d.train_rows.is_empty());
+        halves.push((a, d.train_rows));
+    }
+    let (a, b) = (&halves[0].1, &halves[1].1);
+    assert!(a.iter().all(|r| !b.contains(r)), "disjoint");
+    let mut both: Vec<usize> = a.iter().chain(b).copied().collect();
+    both.sort_unstable();
+    assert_eq!(both, all.train_rows, "together every training row");
+    // The fixture has 3 training episodes: part 1/2 gets two, 2/2 one.
+    assert_eq!((a.len(), b.len()), (20, 10));
+    let split: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(
+        halves[0].0.out.join("data_split.json"),
+    )?)?;
+    assert_eq!(split["train_part"], "1/2");
+    assert_eq!(split["train_episodes"], 2);
+    // Resuming the 1/2 run as 2/2 (or on all episodes) is refused, as 1/2 is accepted.
+    let mut r = halves[0].0.clone();
+    r.resume = Some(r.out.clone());
+    setup(&r, &r.out)?;
+    for other in [Some(part("2/2")?), None] {
+        r.train_part = other;
+        let e = setup(&r, &r.out)
+            .err()
+            .expect("another part must be refused");
+        assert!(e.to_string().contains("--train-part"), "{e}");
+    }
+    let mut empty = args(&data, &tmp.path().join("empty"), 2);
+    empty.train_part = Some(part("4/4")?);
+    let e = setup(&empty, &empty.out)
+        .err()
+        .expect("an empty part must be refused");
+    assert!(e.to_string().contains("no training episode"), "{e}");
+    Ok(())
+}
+
 /// `train-wm` over two datasets: rows of the second follow the first's, both contribute
 /// training and held-out rows, and the world model trains on them.
 #[test]

@@ -46,6 +46,11 @@ pub struct CommonArgs {
     /// run, `train` the whole section from the world-model run).
     #[arg(long)]
     pub world_model_config: Option<PathBuf>,
+    /// Train on part I of N of the training episodes (`1/2`: every second one from the first),
+    /// keeping the whole dataset's statistics and validation episodes, so that a `--init` run
+    /// on `2/2` sees episodes its start never trained on. Default: all of them.
+    #[arg(long, value_name = "I/N", value_parser = pearl_data::EpisodePart::parse)]
+    pub train_part: Option<pearl_data::EpisodePart>,
 }
 
 #[derive(Args)]
@@ -166,6 +171,7 @@ impl CommonArgs {
         a.batch_size = self.batch_size;
         a.lr = self.lr;
         a.warmup = self.warmup;
+        a.train_part = self.train_part;
         a.augment = match (self.augment, self.no_augment) {
             (true, _) => Some(true),
             (_, true) => Some(false),

@@ -97,8 +97,19 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
     cfg.backbone.llm.bos_token_id = bos_id;
     let pad_id = tokenizer.pad_id();
     let (mut train_rows, mut val_rows, mut offset) = (vec![], vec![], 0);
+    let mut split = SplitRecord {
+        train_part: args.train_part.map(|p| p.to_string()),
+        train_episodes: 0,
+        val_episodes: 0,
+    };
     for d in std::iter::once(&ds).chain(&extra) {
-        let (train_eps, val_eps) = split_episodes(d.num_episodes(), args.val_fraction, args.seed);
+        let (mut train_eps, val_eps) =
+            split_episodes(d.num_episodes(), args.val_fraction, args.seed);
+        if let Some(part) = args.train_part {
+            train_eps = part.select(&train_eps);
+        }
+        split.train_episodes += train_eps.len();
+        split.val_episodes += val_eps.len();
         train_rows.extend(
             rows_of_episodes(d, &train_eps)
                 .into_iter()
@@ -111,6 +122,15 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
         );
         offset += d.num_frames();
     }
+    if let Some(part) = args.train_part {
+        if train_rows.is_empty() {
+            anyhow::bail!(
+                "--train-part {part} leaves no training episode ({} in all)",
+                split.train_episodes
+            );
+        }
+    }
+    split.check_and_write(args, artifacts_dir)?;
     Ok(DataSetup {
         ds,
         extra,
@@ -124,6 +144,49 @@ pub fn setup(args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<DataSetup
         bos_id,
         pad_id,
     })
+}
+
+/// Which episodes a run trains and validates on (`data_split.json` in the run directory). A
+/// resumed run must see the same part of the data: its batches are a function of the step and
+/// of the training rows.
+#[derive(serde::Serialize, serde::Deserialize, PartialEq, Debug)]
+struct SplitRecord {
+    /// `--train-part`, as `I/N`; `None`: every training episode.
+    train_part: Option<String>,
+    train_episodes: usize,
+    val_episodes: usize,
+}
+
+const SPLIT_FILE: &str = "data_split.json";
+
+impl SplitRecord {
+    /// Refuse a `--resume` whose run recorded another split (runs written before this record
+    /// existed are not checked), then write this one.
+    fn check_and_write(&self, args: &StageArgs, artifacts_dir: &Path) -> anyhow::Result<()> {
+        if let Some(run) = &args.resume {
+            let p = run.join(SPLIT_FILE);
+            if let Ok(text) = std::fs::read_to_string(&p) {
+                let was: SplitRecord = serde_json::from_str(&text)
+                    .with_context(|| format!("cannot parse {}", p.display()))?;
+                if was != *self {
+                    let part = |r: &SplitRecord| r.train_part.clone().unwrap_or("all".into());
+                    anyhow::bail!(
+                        "cannot resume {}: it trained on {} training episodes (--train-part {}), this run would on {} (--train-part {}); pass the run's --train-part and --seed",
+                        run.display(),
+                        was.train_episodes,
+                        part(&was),
+                        self.train_episodes,
+                        part(self)
+                    );
+                }
+            }
+        }
+        std::fs::write(
+            artifacts_dir.join(SPLIT_FILE),
+            serde_json::to_string_pretty(self)?,
+        )?;
+        Ok(())
+    }
 }
 
 /// [`setup`] into the run directory, then the `--world-model-config` override if given (the

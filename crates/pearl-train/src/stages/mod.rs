@@ -35,6 +35,9 @@ pub struct StageArgs {
     pub val_batches: usize,
     /// Fraction of episodes held out for validation.
     pub val_fraction: f64,
+    /// Train on one part of the training episodes only (`--train-part I/N`); the validation
+    /// episodes and the statistics stay the whole dataset's. `None`: all of them.
+    pub train_part: Option<pearl_data::EpisodePart>,
     pub workers: usize,
     /// Peak learning rate override.
     pub lr: Option<f64>,
@@ -118,6 +121,7 @@ impl StageArgs {
             val_every: 100,
             val_batches: 2,
             val_fraction: 0.1,
+            train_part: None,
             workers: 2,
             lr: None,
             warmup: None,
