@@ -80,6 +80,11 @@ pub struct WmEvalReport {
     /// RMS change of `z_K` with a zero future, over `edit_rms`: how much of the edit reads the
     /// future at all.
     pub edit_future_share: Option<f64>,
+    /// `--policy`, at any K: the held-out action MSE of the checkpoint as it is served (its K,
+    /// its configured future; normalised units, the whole chunk, plan noise on): a K = 0 trunk
+    /// and a K > 0 policy on one scale. At K > 0 it equals `action_mse_imagined` for a policy
+    /// that reads the imagined future (the same draws).
+    pub action_mse: Option<f64>,
     /// `--policy` at its K > 0: the held-out action MSE (normalised units, the whole chunk, the
     /// same plan noise and template) with the FutureEncoder reading the imagined future, a
     /// zero future, and the sample's recorded future (`FutureControl::Real`): what each future
@@ -187,6 +192,7 @@ pub fn evaluate(
     let mut chain = [0.0f64; 4];
     let mut actions = [0.0f64; 3];
     let mut by_scale = [0.0f64; EDIT_SCALES.len()];
+    let mut served = (0.0f64, 0usize);
     let mut bar = crate::progress::TrainProgress::new(picked.len() as u64, 0);
     let mut done = 0u64;
     for (bi, chunk) in picked.chunks(cfg.batch_size.max(2)).enumerate() {
@@ -226,6 +232,27 @@ pub fn evaluate(
             ps.1 += s.anchor_swap_rms * bsz as f64;
             ps.2 += bsz;
             let k = p.config().refine.k;
+            // Held-out action MSE (summed over rows) of `p` reading `control` (None: its
+            // configured future) with its write-back scaled by `scale`; one stream per batch,
+            // so every variant sees the same plan noise and rollout template.
+            let ar = |control: Option<pearl_model::refine::FutureControl>,
+                      scale: f64|
+             -> anyhow::Result<f64> {
+                let mut r = Rng::derive(cfg.seed, &format!("wm-eval/actions/{bi}"));
+                let opts = pearl_model::ForwardOptions::noisy(k, false);
+                let out = match control {
+                    None => p.forward(&input, opts, &mut r)?,
+                    Some(c) => p.forward_under_scaled(c, scale, &input, opts, &mut r)?,
+                };
+                let mse = (out.actions.to_dtype(DType::F32)? - &b.actions)?
+                    .sqr()?
+                    .mean_all()?
+                    .to_dtype(DType::F64)?
+                    .to_scalar::<f64>()?;
+                Ok(mse * bsz as f64)
+            };
+            served.0 += ar(None, 1.0)?;
+            served.1 += bsz;
             if k > 0 {
                 // Its own stream, so the other figures keep their draws.
                 let mut er = Rng::derive(cfg.seed, &format!("wm-eval/edit/{bi}"));
@@ -233,23 +260,12 @@ pub fn evaluate(
                 edit.0 += e.edit_rms.powi(2) * bsz as f64;
                 edit.1 += e.template_rms.powi(2) * bsz as f64;
                 edit.2 += bsz;
-                let ar = |control, scale: f64| -> anyhow::Result<f64> {
-                    let mut r = Rng::derive(cfg.seed, &format!("wm-eval/actions/{bi}"));
-                    let opts = pearl_model::ForwardOptions::noisy(k, false);
-                    let out = p.forward_under_scaled(control, scale, &input, opts, &mut r)?;
-                    let mse = (out.actions.to_dtype(DType::F32)? - &b.actions)?
-                        .sqr()?
-                        .mean_all()?
-                        .to_dtype(DType::F64)?
-                        .to_scalar::<f64>()?;
-                    Ok(mse * bsz as f64)
-                };
                 use pearl_model::refine::FutureControl as F;
                 for (acc, c) in actions.iter_mut().zip([F::Imagined, F::Zeros, F::Real]) {
-                    *acc += ar(c, 1.0)?;
+                    *acc += ar(Some(c), 1.0)?;
                 }
                 for (acc, &scale) in by_scale.iter_mut().zip(&EDIT_SCALES) {
-                    *acc += ar(F::Imagined, scale)?;
+                    *acc += ar(Some(F::Imagined), scale)?;
                 }
                 for (acc, v) in chain.iter_mut().zip([
                     e.future_template_rms,
@@ -329,6 +345,7 @@ pub fn evaluate(
         summary_template_rms: (edit.2 > 0).then(|| (chain[1] / edit.2 as f64).sqrt()),
         summary_rms: (edit.2 > 0).then(|| (chain[2] / edit.2 as f64).sqrt()),
         edit_future_share: (edit.2 > 0 && edit.0 > 0.0).then(|| (chain[3] / edit.0).sqrt()),
+        action_mse: (served.1 > 0).then(|| served.0 / served.1 as f64),
         action_mse_imagined: (edit.2 > 0).then(|| actions[0] / edit.2 as f64),
         action_mse_zeros: (edit.2 > 0).then(|| actions[1] / edit.2 as f64),
         action_mse_real: (edit.2 > 0).then(|| actions[2] / edit.2 as f64),

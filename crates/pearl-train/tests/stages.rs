@@ -420,6 +420,46 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     assert!(report.imagined_mse.is_finite() && report.imagined_mse > 0.0);
     assert!(report.copy_current_mse.is_finite() && report.vae_recon_mse.is_finite());
     assert!(report.plan_sensitivity.is_none(), "no policy given");
+    assert!(report.action_mse.is_none(), "no policy given");
+    // With a policy (random weights) at K = 2 and at K = 0: the action error as served at both,
+    // the rounds' diagnostics only where there are rounds.
+    for k in [2, 0] {
+        let mut pc = wd.cfg.clone();
+        pc.refine.k = k;
+        let out = tmp.path().join(format!("policy_k{k}"));
+        let stage = SftStage::new(
+            &pc,
+            None,
+            None,
+            0,
+            &out,
+            wd.bos_id,
+            wd.pad_id,
+            DType::F32,
+            &Device::Cpu,
+        )?;
+        let (r, _) = pearl_train::wm_eval::evaluate(
+            wm.world_model(),
+            &wd,
+            &ec,
+            Some(stage.policy()),
+            &Device::Cpu,
+        )?;
+        let a = r.action_mse.expect("action_mse with a policy");
+        assert!(a.is_finite() && a > 0.0, "K = {k}: {a}");
+        assert!(r.plan_sensitivity.is_some_and(f64::is_finite), "K = {k}");
+        if k > 0 {
+            // The configured future is the imagined one: the same draws, the same figure.
+            assert_eq!(r.action_mse_imagined, Some(a));
+            let scales = r.action_mse_by_edit_scale.expect("edit scales at K > 0");
+            assert_eq!(scales[1], [1.0, a]);
+            for v in [r.action_mse_zeros, r.action_mse_real, r.edit_rms] {
+                assert!(v.is_some_and(f64::is_finite), "K = {k}: {v:?}");
+            }
+        } else {
+            assert!(r.action_mse_imagined.is_none() && r.edit_rms.is_none());
+        }
+    }
     // Per-view figures average to the overall ones (both views weigh the same).
     for (per_view, all) in [
         (&report.vae_recon_mse_per_view, report.vae_recon_mse),

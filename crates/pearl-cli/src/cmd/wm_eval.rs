@@ -105,6 +105,9 @@ pub fn run(a: WmEvalArgs) -> anyhow::Result<()> {
         if let Some(f) = report.edit_future_share {
             println!("a zero future changes the rounds' edit by {f:.5} of its size");
         }
+        if let Some(a) = report.action_mse {
+            println!("held-out action MSE of the policy as served: {a:.5}");
+        }
         if let (Some(i), Some(z), Some(r)) = (
             report.action_mse_imagined,
             report.action_mse_zeros,
