@@ -421,11 +421,14 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
     assert!(report.copy_current_mse.is_finite() && report.vae_recon_mse.is_finite());
     assert!(report.plan_sensitivity.is_none(), "no policy given");
     assert!(report.action_mse.is_none(), "no policy given");
-    // With a policy (random weights) at K = 2 and at K = 0: the action error as served at both,
-    // the rounds' diagnostics only where there are rounds.
+    // With a policy at K = 2 and at K = 0: the action error as served at both, the rounds'
+    // diagnostics only where there are rounds. Two SFT steps move the action head off its zero
+    // initialisation (else every chunk is 0 and every action error the same), and RefineNet
+    // starts non-zero, so the rounds edit.
     for k in [2, 0] {
         let mut pc = wd.cfg.clone();
         pc.refine.k = k;
+        pc.refine.zero_out_proj = false;
         let out = tmp.path().join(format!("policy_k{k}"));
         let stage = SftStage::new(
             &pc,
@@ -438,6 +441,7 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
             DType::F32,
             &Device::Cpu,
         )?;
+        runner::run(&stage, &wd, &args(&data, &out, 2), o(2))?;
         let (r, _) = pearl_train::wm_eval::evaluate(
             wm.world_model(),
             &wd,
@@ -456,6 +460,13 @@ fn world_model_stage_reads_several_datasets() -> anyhow::Result<()> {
             for v in [r.action_mse_zeros, r.action_mse_real, r.edit_rms] {
                 assert!(v.is_some_and(f64::is_finite), "K = {k}: {v:?}");
             }
+            // The controls reach the actions: a zero future and no edit give other errors.
+            assert_ne!(
+                r.action_mse_zeros,
+                Some(a),
+                "a zero future changes the chunk"
+            );
+            assert_ne!(scales[0][1], a, "without the edit the chunk differs");
         } else {
             assert!(r.action_mse_imagined.is_none() && r.edit_rms.is_none());
         }

@@ -171,7 +171,7 @@ impl SplitRecord {
                 if was != *self {
                     let part = |r: &SplitRecord| r.train_part.clone().unwrap_or("all".into());
                     anyhow::bail!(
-                        "cannot resume {}: it trained on {} training episodes (--train-part {}), this run would on {} (--train-part {}); pass the run's --train-part and --seed",
+                        "cannot resume {}: it trained on {} training episodes (--train-part {}), this run would train on {} (--train-part {}); pass the run's --train-part and --seed",
                         run.display(),
                         was.train_episodes,
                         part(&was),
